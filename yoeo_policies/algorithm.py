@@ -1,0 +1,188 @@
+"""The YOEO update, read top to bottom like the paper's Algorithm 1.
+
+Stage 1 trains ``Y_psi`` with n-step distributional TD (IQN quantile-Huber loss, EMA target). Stage 2 regresses
+each ``Q_e`` onto ``R + gamma^n (1 - d) Y_e(s_{t+n}; 0.5)`` of its own fixed ``Y_e`` plus ``lambda R(s; theta)``
+(Eq. 3), then the actor climbs ``min_e Q_e(s, pi(s))``. Actions live in the normalised box [-1, 1]^|A|.
+
+Every step is a fixed sequence of tensor ops with no host synchronisation, so it can be captured in a CUDA graph.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import nn
+
+from .config import YOEOConfig
+from .data.nstep import NStepBatch
+from .nn import ActionValueEnsemble, DeterministicActor, QuantileValueEnsemble, kernels_and_biases
+
+
+def quantile_huber_loss(
+    predictions: torch.Tensor, targets: torch.Tensor, taus: torch.Tensor, kappa: float
+) -> torch.Tensor:
+    """IQN loss per member: ``sum_i mean_j |tau_i - 1{delta_ij <= 0}| L_kappa(delta_ij) / kappa``, batch mean.
+
+    Args:
+        predictions: ``(E, B, N)`` quantiles at ``taus``.
+        targets: ``(E, B, N')`` target samples (no gradient).
+        taus: ``(E, B, N)``.
+    Returns:
+        ``(E,)`` loss of each member.
+    """
+    delta = targets.unsqueeze(2) - predictions.unsqueeze(3)  # (E, B, N, N')
+    abs_delta = delta.abs()
+    huber = torch.where(abs_delta <= kappa, 0.5 * delta.square(), kappa * (abs_delta - 0.5 * kappa))
+    weight = (taus.unsqueeze(3) - (delta.detach() <= 0).to(delta.dtype)).abs()
+    return (weight * huber / kappa).mean(dim=3).sum(dim=2).mean(dim=1)
+
+
+def soft_upper_bound(bound: torch.Tensor, q_values: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Eq. 3's soft constraint ``T log[exp(Y/T) + sum_k exp(Q_k/T)]``; ``bound (E, B)``, ``q_values (E, B, K)``."""
+    logits = torch.cat([bound.unsqueeze(-1), q_values], dim=-1) / temperature
+    return temperature * torch.logsumexp(logits, dim=-1)
+
+
+class YOEOLearner(nn.Module):
+    """The networks, optimisers and the two update steps of YOEO."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: YOEOConfig) -> None:
+        super().__init__()
+        self.obs_dim, self.act_dim, self.config = obs_dim, act_dim, config
+        vc, qc, ac = config.value, config.action_value, config.actor
+        self.value = QuantileValueEnsemble(obs_dim, vc.ensemble_size, vc.hidden, vc.feature_dim, vc.num_cosines)
+        self.value_target = copy.deepcopy(self.value).requires_grad_(False)
+        self.q = ActionValueEnsemble(obs_dim, act_dim, qc.ensemble_size, qc.hidden)
+        self.actor = DeterministicActor(obs_dim, act_dim, ac.hidden)
+        self._optimizers: dict[str, torch.optim.Optimizer] = {}
+
+    # ------------------------------------------------------------------ optimisers
+    def make_optimizers(self, capturable: bool = False) -> None:
+        """(Re)create the three optimisers on the module's current device."""
+        vc, qc, ac = self.config.value, self.config.action_value, self.config.actor
+        fused = {"capturable": True, "fused": True} if capturable else {}
+        self._optimizers["value"] = torch.optim.Adam(self.value.parameters(), lr=vc.lr, eps=vc.adam_eps, **fused)
+        kernels, biases = kernels_and_biases(self.q)
+        # TFA's decoupled decay is w <- w - wd * w per step; torch's AdamW applies lr * wd, hence wd / lr.
+        self._optimizers["q"] = torch.optim.AdamW(
+            [{"params": kernels, "weight_decay": qc.weight_decay / qc.lr}, {"params": biases, "weight_decay": 0.0}],
+            lr=qc.lr,
+            **fused,
+        )
+        self._optimizers["actor"] = torch.optim.Adam(self.actor.parameters(), lr=ac.lr, eps=ac.adam_eps, **fused)
+
+    @property
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        if not self._optimizers:
+            self.make_optimizers()
+        return self._optimizers
+
+    # ------------------------------------------------------------------ stage 1
+    def value_loss(self, batch: NStepBatch) -> torch.Tensor:
+        """Per-member n-step distributional TD loss of ``Y_psi``; returns ``(E,)``."""
+        vc = self.config.value
+        members, size = batch.returns.shape
+        taus = torch.rand(members, size, vc.num_quantiles, device=batch.returns.device)
+        predictions = self.value(batch.observations, taus)
+        with torch.no_grad():
+            next_taus = torch.rand(members, size, vc.num_target_quantiles, device=batch.returns.device)
+            next_quantiles = self.value_target(batch.next_observations, next_taus)
+            targets = batch.returns.unsqueeze(-1) + batch.discounts.unsqueeze(-1) * next_quantiles
+        return quantile_huber_loss(predictions, targets, taus, vc.huber_kappa)
+
+    def value_step(self, batch: NStepBatch) -> dict[str, torch.Tensor]:
+        """One stage-1 update of every Y member and its EMA target."""
+        optimizer = self.optimizers["value"]
+        losses = self.value_loss(batch)
+        optimizer.zero_grad(set_to_none=False)
+        losses.sum().backward()
+        optimizer.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(
+                list(self.value_target.parameters()),
+                list(self.value.parameters()),
+                self.config.value.target_update_rate,
+            )
+        return {"value/loss": losses.detach().mean()}
+
+    # ------------------------------------------------------------------ stage 2
+    def _y(self, obs: torch.Tensor, tau: float) -> torch.Tensor:
+        """``Y_e(s; tau)`` of the member paired with each ``Q_e``; ``obs (E_q, B, obs_dim)`` -> ``(E_q, B)``."""
+        members = obs.shape[0]
+        value_members = self.value.ensemble_size
+        if members < value_members:
+            pad = obs.new_zeros(value_members - members, *obs.shape[1:])
+            return self.value.quantile(torch.cat([obs, pad]), tau)[:members]
+        return self.value.quantile(obs, tau)
+
+    def action_value_loss(self, batch: NStepBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Eq. 2 with Eq. 3 for every ``Q_e`` on its own batch; returns the summed loss and metrics."""
+        qc = self.config.action_value
+        obs, actions = batch.observations, batch.actions
+        members, size, _ = obs.shape
+        with torch.no_grad():
+            targets = batch.returns + batch.discounts * self._y(batch.next_observations, qc.target_quantile)
+        q_data = self.q(obs, actions)
+        error = q_data - targets
+        if qc.td_loss == "huber":
+            td = nn.functional.huber_loss(q_data, targets, reduction="none", delta=1.0)
+        else:
+            td = 0.5 * error.square()
+        loss = td.mean(dim=1)
+        metrics = {"q/td_loss": td.mean().detach(), "q/data_q": q_data.mean().detach()}
+
+        if qc.regularizer_weight > 0 and (qc.use_actor_regularizer or qc.use_uniform_regularizer):
+            samples = qc.num_action_samples
+            obs_rep = obs.unsqueeze(2).expand(members, size, samples, self.obs_dim)
+            regularizer = torch.zeros_like(loss)
+            if qc.use_actor_regularizer:
+                with torch.no_grad():
+                    bound_hi = self._y(obs, qc.actor_quantile)
+                    policy_actions = self.actor(obs).unsqueeze(2)
+                    noise = (torch.randn(members, size, samples, self.act_dim, device=obs.device)
+                             * qc.actor_noise_std).clamp(-qc.actor_noise_clip, qc.actor_noise_clip)
+                    proposals = (policy_actions + noise).clamp(-1.0, 1.0)
+                q_policy = self.q(obs_rep, proposals)
+                term = soft_upper_bound(bound_hi, q_policy, qc.regularizer_temperature)
+                regularizer = regularizer + term.mean(dim=1)
+                metrics["q/policy_q"] = q_policy.mean().detach()
+                metrics["q/policy_violation"] = (q_policy > bound_hi.unsqueeze(-1)).float().mean()
+            if qc.use_uniform_regularizer:
+                with torch.no_grad():
+                    bound_lo = self._y(obs, qc.uniform_quantile)
+                    uniform = torch.rand(members, size, samples, self.act_dim, device=obs.device) * 2.0 - 1.0
+                q_uniform = self.q(obs_rep, uniform)
+                term = soft_upper_bound(bound_lo, q_uniform, qc.regularizer_temperature)
+                regularizer = regularizer + term.mean(dim=1)
+                metrics["q/uniform_q"] = q_uniform.mean().detach()
+                metrics["q/uniform_violation"] = (q_uniform > bound_lo.unsqueeze(-1)).float().mean()
+            loss = loss + qc.regularizer_weight * regularizer
+            metrics["q/regularizer"] = regularizer.mean().detach()
+        metrics["q/loss"] = loss.mean().detach()
+        return loss.sum(), metrics
+
+    def actor_loss(self, obs: torch.Tensor) -> torch.Tensor:
+        """``-E_s agg_e Q_e(s, pi(s))`` on ``obs (B, obs_dim)``."""
+        q_values = self.q.all_members(obs, self.actor(obs))
+        if self.config.actor.aggregation == "min":
+            aggregated = q_values.min(dim=0).values
+        else:
+            aggregated = q_values.mean(dim=0)
+        return -aggregated.mean()
+
+    def action_value_step(self, batch: NStepBatch) -> dict[str, torch.Tensor]:
+        """Update theta with Eq. 2, then phi against the updated ``min_e Q_e`` on member 0's states."""
+        q_optimizer, actor_optimizer = self.optimizers["q"], self.optimizers["actor"]
+        loss, metrics = self.action_value_loss(batch)
+        q_optimizer.zero_grad(set_to_none=False)
+        loss.backward()
+        q_optimizer.step()
+
+        actor_params = list(self.actor.parameters())
+        actor_loss = self.actor_loss(batch.observations[0])
+        actor_optimizer.zero_grad(set_to_none=False)
+        actor_loss.backward(inputs=actor_params)
+        actor_optimizer.step()
+        metrics["actor/loss"] = actor_loss.detach()
+        return metrics

@@ -1,0 +1,150 @@
+"""Every YOEO hyperparameter in one place, with the paper's values (Table A.1) as defaults."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+
+@dataclass
+class ValueConfig:
+    """Stage 1: the ensemble of implicit-quantile state-value distributions ``Y_psi`` of the behaviour policy."""
+
+    ensemble_size: int = 5  # number of Y members (paper: 5)
+    hidden: tuple[int, ...] = (256, 256)  # E_psi and F_psi hidden widths
+    feature_dim: int = 64  # |F|, width of E_psi's output and of T_psi
+    num_cosines: int = 64  # cosine basis functions [cos(pi i tau)]_{i=0}^{63}
+    num_quantiles: int = 16  # N, quantile levels sampled for the prediction
+    num_target_quantiles: int = 16  # N', quantile levels sampled for the target
+    huber_kappa: float = 1.0  # kappa of the quantile Huber loss
+    lr: float = 1e-4  # Adam learning rate
+    adam_eps: float = 1e-8  # Adam epsilon (TF default in the authors' code)
+    target_update_rate: float = 0.005  # EMA rate of the target network (polyak 0.995)
+    steps: int = 1_000_000  # gradient steps
+
+
+@dataclass
+class ActionValueConfig:
+    """Stage 2: the Q ensemble regressed onto the fixed Y, with the pessimistic regulariser, and the actor."""
+
+    ensemble_size: int = 5  # Q members; Q_e is paired with Y_e (needs ensemble_size <= value ensemble)
+    hidden: tuple[int, ...] = (256, 256)  # Q widths (swish)
+    lr: float = 1e-3  # AdamW learning rate
+    weight_decay: float = 1e-8  # decoupled decay per step on kernels only, not scaled by lr (TFA AdamW)
+    target_quantile: float = 0.5  # Y level used as the bootstrap value: the median (paper, Eq. 2)
+    td_loss: Literal["squared", "huber"] = "squared"  # paper: 1/2 |.|^2; authors' code: Huber(delta=1)
+    regularizer_weight: float = 0.1  # lambda (1.0 for medium-expert datasets)
+    use_actor_regularizer: bool = True  # active term: actor actions against Y(s; tau_1)
+    use_uniform_regularizer: bool = True  # passive term: uniform actions against Y(s; tau_2)
+    actor_quantile: float = 0.9  # tau_1
+    uniform_quantile: float = 0.1  # tau_2
+    num_action_samples: int = 10  # n_b, actions sampled per state from each distribution
+    regularizer_temperature: float = 1.0  # T of the soft constraint (the paper's log-sum-exp is T = 1)
+    actor_noise_std: float = 0.3  # TD3 noise sigma on actor actions
+    actor_noise_clip: float = 0.5  # TD3 noise clip
+    steps: int = 1_000_000  # gradient steps
+
+
+@dataclass
+class ActorConfig:
+    """The deterministic actor ``pi_phi`` that climbs min-ensemble Q."""
+
+    hidden: tuple[int, ...] = (256, 256)  # widths (swish), tanh output
+    lr: float = 3e-4  # Adam learning rate
+    adam_eps: float = 1e-7  # Keras Adam epsilon, as in the authors' code
+    aggregation: Literal["min", "mean"] = "min"  # how the ensemble is reduced for the actor's objective
+
+
+@dataclass
+class NonParametricConfig:
+    """The non-parametric policy pi~: argmax of min-ensemble Q over the actions of the nearest dataset states."""
+
+    num_neighbours: int = 100  # nearest dataset states whose actions are the candidates
+    index: Literal["auto", "exact", "hnsw"] = "auto"  # exact on CUDA, HNSW (approximate) on the CPU
+
+
+@dataclass
+class YOEOConfig:
+    """The whole YOEO configuration; defaults are the paper's (Goo & Niekum 2021, Table A.1)."""
+
+    gamma: float = 0.99  # discount
+    n_step: int = 10  # n of the n-step returns for both stages
+    batch_size: int = 100  # per ensemble member; each member draws its own batch
+    truncation: Literal["bootstrap", "drop"] = "bootstrap"  # timeouts: shorter return + bootstrap, or drop (authors)
+    seed: int = 0
+    value: ValueConfig = field(default_factory=ValueConfig)
+    action_value: ActionValueConfig = field(default_factory=ActionValueConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    nonparametric: NonParametricConfig = field(default_factory=NonParametricConfig)
+    capture: Literal["auto", "cuda-graph", "none"] = "auto"  # CUDA-graph the training step on CUDA
+    log_interval: int = 1000  # steps between logged metrics
+    diagnostics_states: int = 5000  # dataset states used for the Monte-Carlo diagnostics
+
+    def __post_init__(self) -> None:
+        for name, sub in (("value", ValueConfig), ("action_value", ActionValueConfig),
+                          ("actor", ActorConfig), ("nonparametric", NonParametricConfig)):
+            value = getattr(self, name)
+            if isinstance(value, dict):
+                setattr(self, name, _from_dict(sub, value))
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first inconsistent field."""
+        checks = [
+            (0.0 < self.gamma <= 1.0, "gamma must be in (0, 1]"),
+            (self.n_step >= 1, "n_step must be >= 1"),
+            (self.batch_size >= 1, "batch_size must be >= 1"),
+            (self.truncation in ("bootstrap", "drop"), "truncation must be 'bootstrap' or 'drop'"),
+            (self.value.ensemble_size >= 1, "value.ensemble_size must be >= 1"),
+            (1 <= self.action_value.ensemble_size <= self.value.ensemble_size,
+             "action_value.ensemble_size must be between 1 and value.ensemble_size (Q_e is paired with Y_e)"),
+            (self.action_value.td_loss in ("squared", "huber"), "action_value.td_loss must be 'squared' or 'huber'"),
+            (self.action_value.regularizer_weight >= 0, "action_value.regularizer_weight (lambda) must be >= 0"),
+            (0 < self.action_value.actor_quantile < 1, "action_value.actor_quantile (tau_1) must be in (0, 1)"),
+            (0 < self.action_value.uniform_quantile < 1, "action_value.uniform_quantile (tau_2) must be in (0, 1)"),
+            (self.action_value.num_action_samples >= 1, "action_value.num_action_samples must be >= 1"),
+            (self.action_value.regularizer_temperature > 0, "action_value.regularizer_temperature must be > 0"),
+            (self.actor.aggregation in ("min", "mean"), "actor.aggregation must be 'min' or 'mean'"),
+            (self.nonparametric.num_neighbours >= 1, "nonparametric.num_neighbours must be >= 1"),
+            (self.nonparametric.index in ("auto", "exact", "hnsw"), "nonparametric.index must be auto/exact/hnsw"),
+            (self.capture in ("auto", "cuda-graph", "none"), "capture must be auto, cuda-graph or none"),
+            (self.value.steps >= 0 and self.action_value.steps >= 0, "steps must be >= 0"),
+            (self.log_interval >= 1, "log_interval must be >= 1"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(f"invalid YOEOConfig: {message}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dictionary (tuples become lists)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "YOEOConfig":
+        """Inverse of :meth:`to_dict`; unknown keys are an error, missing keys take defaults."""
+        return _from_dict(cls, data)
+
+    @classmethod
+    def for_dataset(cls, dataset_id: str, **overrides: Any) -> "YOEOConfig":
+        """The paper's configuration for a dataset: lambda = 1.0 for ``*-medium-expert*``, else 0.1."""
+        config = cls(**overrides)
+        if "medium-expert" in dataset_id or "medium_expert" in dataset_id:
+            config.action_value.regularizer_weight = 1.0
+        return config
+
+
+def _from_dict(cls: type, data: dict[str, Any]) -> Any:
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s): {sorted(unknown)}; known: {sorted(names)}")
+    kwargs = {}
+    for key, value in data.items():
+        default = names[key].default
+        if isinstance(value, list) and isinstance(default, tuple):
+            value = tuple(value)
+        if key == "hidden" and isinstance(value, list):
+            value = tuple(value)
+        kwargs[key] = value
+    return cls(**kwargs)

@@ -1,0 +1,15 @@
+"""Network definitions: batched ensembles, the quantile value ensemble, the Q ensemble and the actor."""
+
+from .action_value import ActionValueEnsemble
+from .actor import DeterministicActor
+from .ensemble import EnsembleLinear, EnsembleMLP, kernels_and_biases
+from .value_distribution import QuantileValueEnsemble
+
+__all__ = [
+    "ActionValueEnsemble",
+    "DeterministicActor",
+    "EnsembleLinear",
+    "EnsembleMLP",
+    "QuantileValueEnsemble",
+    "kernels_and_biases",
+]
