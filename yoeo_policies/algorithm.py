@@ -107,56 +107,63 @@ class YOEOLearner(nn.Module):
         return {"value/loss": losses.detach().mean()}
 
     # ------------------------------------------------------------------ stage 2
-    def _y(self, obs: torch.Tensor, tau: float) -> torch.Tensor:
-        """``Y_e(s; tau)`` of the member paired with each ``Q_e``; ``obs (E_q, B, obs_dim)`` -> ``(E_q, B)``."""
-        members = obs.shape[0]
+    def _y_levels(self, obs: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
+        """``Y_e(s; tau)`` at fixed ``levels (L,)`` of the member paired with each ``Q_e``.
+
+        ``obs (E_q, B, obs_dim)`` -> ``(E_q, B, L)``; with fewer Q than Y members the first ``E_q`` Y members serve.
+        """
+        members, size, _ = obs.shape
         value_members = self.value.ensemble_size
         if members < value_members:
-            pad = obs.new_zeros(value_members - members, *obs.shape[1:])
-            return self.value.quantile(torch.cat([obs, pad]), tau)[:members]
-        return self.value.quantile(obs, tau)
+            obs = torch.cat([obs, obs.new_zeros(value_members - members, size, obs.shape[-1])])
+        taus = levels.expand(value_members, size, levels.shape[0])
+        return self.value(obs, taus)[:members]
 
     def action_value_loss(self, batch: NStepBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Eq. 2 with Eq. 3 for every ``Q_e`` on its own batch; returns the summed loss and metrics."""
+        """Eq. 2 with Eq. 3 for every ``Q_e`` on its own batch; returns the summed loss and metrics.
+
+        The three Y levels (median at s_{t+n}, tau_1 and tau_2 at s_t) come from one pass of Y, and Q on data,
+        actor-proposed and uniform actions from one pass of Q, to keep the step to few kernels.
+        """
         qc = self.config.action_value
         obs, actions = batch.observations, batch.actions
         members, size, _ = obs.shape
+        samples = qc.num_action_samples
+        regularize = qc.regularizer_weight > 0 and (qc.use_actor_regularizer or qc.use_uniform_regularizer)
         with torch.no_grad():
-            targets = batch.returns + batch.discounts * self._y(batch.next_observations, qc.target_quantile)
-        q_data = self.q(obs, actions)
-        error = q_data - targets
+            levels = torch.tensor([qc.target_quantile, qc.actor_quantile, qc.uniform_quantile], device=obs.device)
+            both = torch.cat([batch.next_observations, obs], dim=1)
+            y = self._y_levels(both, levels)  # (E, 2B, 3)
+            targets = batch.returns + batch.discounts * y[:, :size, 0]
+            bound_hi, bound_lo = y[:, size:, 1], y[:, size:, 2]
+            groups = [actions.unsqueeze(2)]
+            if regularize and qc.use_actor_regularizer:
+                noise = (torch.randn(members, size, samples, self.act_dim, device=obs.device)
+                         * qc.actor_noise_std).clamp(-qc.actor_noise_clip, qc.actor_noise_clip)
+                groups.append((self.actor(obs).unsqueeze(2) + noise).clamp(-1.0, 1.0))
+            if regularize and qc.use_uniform_regularizer:
+                groups.append(torch.rand(members, size, samples, self.act_dim, device=obs.device) * 2.0 - 1.0)
+            all_actions = torch.cat(groups, dim=2)  # (E, B, 1 [+ K] [+ K], A)
+        q_all = self.q(obs.unsqueeze(2).expand(-1, -1, all_actions.shape[2], -1), all_actions)
+        q_data = q_all[:, :, 0]
         if qc.td_loss == "huber":
             td = nn.functional.huber_loss(q_data, targets, reduction="none", delta=1.0)
         else:
-            td = 0.5 * error.square()
+            td = 0.5 * (q_data - targets).square()
         loss = td.mean(dim=1)
         metrics = {"q/td_loss": td.mean().detach(), "q/data_q": q_data.mean().detach()}
-
-        if qc.regularizer_weight > 0 and (qc.use_actor_regularizer or qc.use_uniform_regularizer):
-            samples = qc.num_action_samples
-            obs_rep = obs.unsqueeze(2).expand(members, size, samples, self.obs_dim)
+        if regularize:
             regularizer = torch.zeros_like(loss)
-            if qc.use_actor_regularizer:
-                with torch.no_grad():
-                    bound_hi = self._y(obs, qc.actor_quantile)
-                    policy_actions = self.actor(obs).unsqueeze(2)
-                    noise = (torch.randn(members, size, samples, self.act_dim, device=obs.device)
-                             * qc.actor_noise_std).clamp(-qc.actor_noise_clip, qc.actor_noise_clip)
-                    proposals = (policy_actions + noise).clamp(-1.0, 1.0)
-                q_policy = self.q(obs_rep, proposals)
-                term = soft_upper_bound(bound_hi, q_policy, qc.regularizer_temperature)
-                regularizer = regularizer + term.mean(dim=1)
-                metrics["q/policy_q"] = q_policy.mean().detach()
-                metrics["q/policy_violation"] = (q_policy > bound_hi.unsqueeze(-1)).float().mean()
-            if qc.use_uniform_regularizer:
-                with torch.no_grad():
-                    bound_lo = self._y(obs, qc.uniform_quantile)
-                    uniform = torch.rand(members, size, samples, self.act_dim, device=obs.device) * 2.0 - 1.0
-                q_uniform = self.q(obs_rep, uniform)
-                term = soft_upper_bound(bound_lo, q_uniform, qc.regularizer_temperature)
-                regularizer = regularizer + term.mean(dim=1)
-                metrics["q/uniform_q"] = q_uniform.mean().detach()
-                metrics["q/uniform_violation"] = (q_uniform > bound_lo.unsqueeze(-1)).float().mean()
+            offset = 1
+            terms = ((qc.use_actor_regularizer, bound_hi, "policy"), (qc.use_uniform_regularizer, bound_lo, "uniform"))
+            for enabled, bound, name in terms:
+                if not enabled:
+                    continue
+                q_samples = q_all[:, :, offset : offset + samples]
+                offset += samples
+                regularizer = regularizer + soft_upper_bound(bound, q_samples, qc.regularizer_temperature).mean(dim=1)
+                metrics[f"q/{name}_q"] = q_samples.mean().detach()
+                metrics[f"q/{name}_violation"] = (q_samples > bound.unsqueeze(-1)).float().mean()
             loss = loss + qc.regularizer_weight * regularizer
             metrics["q/regularizer"] = regularizer.mean().detach()
         metrics["q/loss"] = loss.mean().detach()

@@ -1,0 +1,109 @@
+"""Wall time of a policy evaluation per task: MuJoCo Warp (K packed policies) vs Gymnasium vector envs.
+
+    python bench/bench_evaluation.py                                    # all locomotion tasks, 100 episodes
+    python bench/bench_evaluation.py --tasks hopper --episodes 8 --max-steps 50 --packed 1 4
+
+Warp rows report initialisation (model upload, kernel compile or cache load, graph capture) apart
+from the run; the first Warp row of a process also pays the kernel load for that model. Gymnasium
+rows use ``AsyncVectorEnv`` with one worker per CPU core (``--num-envs``). Policies are fixed random
+linear torch policies (``tanh(obs @ W)``), so episodes have realistic lengths only for ``--max-steps``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from evaluation import evaluate_many  # noqa: E402
+from evaluation.tasks import get_task, known_tasks  # noqa: E402
+
+DEFAULT_TASKS = ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"]
+
+
+class LinearPolicy:
+    """``tanh(obs @ W)`` with a fixed random ``W``; answers in the kind it is asked in."""
+
+    def __init__(self, obs_dim: int, act_dim: int, seed: int) -> None:
+        gen = torch.Generator().manual_seed(seed)
+        self.weight = 0.3 * torch.randn(obs_dim, act_dim, generator=gen)
+        self._on: dict[torch.device, torch.Tensor] = {}
+
+    def act(self, obs: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+        if isinstance(obs, np.ndarray):
+            return np.tanh(obs.astype(np.float32) @ self.weight.numpy())
+        weight = self._on.setdefault(obs.device, self.weight.to(obs.device))
+        return torch.tanh(obs.to(torch.float32) @ weight)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=DEFAULT_TASKS,
+                        help=f"task ids or short names (known: {', '.join(known_tasks())})")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per policy")
+    parser.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's)")
+    parser.add_argument("--packed", type=int, nargs="+", default=[1, 4, 16],
+                        help="numbers K of policies packed into one Warp batch")
+    parser.add_argument("--backends", nargs="+", default=["warp", "gymnasium"], choices=["warp", "gymnasium"])
+    parser.add_argument("--device", default=None, help="Warp device (default: CUDA if available, else cpu)")
+    parser.add_argument("--num-envs", type=int, default=None, help="gymnasium sub-envs (default: CPU cores)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
+    args = parser.parse_args(argv)
+
+    rows = []
+    for name in args.tasks:
+        task = get_task(name)
+        if "warp" in args.backends:
+            for k in args.packed:
+                policies = {f"p{j}": LinearPolicy(task.obs_dim, task.act_dim, j) for j in range(k)}
+                results = evaluate_many(policies, task, episodes=args.episodes, backend="warp",
+                                        device=args.device, max_episode_steps=args.max_steps, progress=False)
+                rows.append(_row(task.env_id, f"warp ({results[0].device})", k, results))
+        if "gymnasium" in args.backends:
+            policies = {"p0": LinearPolicy(task.obs_dim, task.act_dim, 0)}
+            results = evaluate_many(policies, task, episodes=args.episodes, backend="gymnasium",
+                                    num_envs=args.num_envs, max_episode_steps=args.max_steps, progress=False)
+            rows.append(_row(task.env_id, f"gymnasium ({results[0].device})", 1, results))
+
+    print(_table(rows), flush=True)
+
+    if args.json is not None:
+        args.json.write_text(json.dumps({"rows": rows, "cpu_count": os.cpu_count()}, indent=2) + "\n")
+
+
+def _row(task: str, backend: str, k: int, results: list) -> dict:
+    timing = results[0].timing
+    steps = sum(r.length for res in results for r in res.records)
+    return {
+        "task": task,
+        "backend": backend,
+        "policies": k,
+        "episodes": len(results[0].records) * k,
+        "env_steps": steps,
+        "init_s": timing["init_s"],
+        "run_s": timing["run_s"],
+        "steps_per_s": steps / timing["run_s"] if timing["run_s"] > 0 else float("nan"),
+        "mean_return_p0": results[0].summary["return"]["mean"],
+    }
+
+
+def _table(rows: list[dict]) -> str:
+    header = ["task", "backend", "K", "episodes", "env steps", "init s", "run s", "run s / policy", "steps/s"]
+    body = [[r["task"], r["backend"], str(r["policies"]), str(r["episodes"]), str(r["env_steps"]),
+             f"{r['init_s']:.2f}", f"{r['run_s']:.2f}", f"{r['run_s'] / r['policies']:.2f}",
+             f"{r['steps_per_s']:.0f}"] for r in rows]  # fmt: skip
+    widths = [max(len(x) for x in col) for col in zip(header, *body)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)), "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in body]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,164 @@
+"""The ``warp`` backend: K policies x N episodes as one MuJoCo Warp batch, one episode per world."""
+
+from __future__ import annotations
+
+import time
+from typing import Sequence
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from evaluation.policy import PolicyAdapter, check_action_shape, nonfinite_action_error
+from evaluation.reference import ReferenceScore
+from evaluation.results import EpisodeRecord
+from evaluation.tasks.base import Task, WarpSizes
+from evaluation.warp_env import WarpBatchEnv, overflow_names
+
+
+class WarpRollout:
+    """Runs ``len(policies) * episodes`` worlds; world ``k * episodes + i`` is policy ``k``'s episode
+    ``i``, which resets with ``seed + i`` for every policy (the policies see the same episodes).
+
+    Finished worlds are frozen; the loop ends when every world is done. Construction uploads the
+    model and compiles/captures the physics (``init_seconds``); :meth:`reset` then :meth:`run` do
+    the evaluation.
+    """
+
+    def __init__(
+        self,
+        task: Task,
+        policies: Sequence[PolicyAdapter],
+        episodes: int,
+        device: str | None = None,
+        max_episode_steps: int | None = None,
+        graph: bool | None = None,
+        sizes: WarpSizes | None = None,
+        references: Sequence[ReferenceScore] = (),
+    ) -> None:
+        self.task = task
+        self.policies = list(policies)
+        self.episodes = int(episodes)
+        self.references = [ref for ref in references if ref.episode_steps]
+        self.env = WarpBatchEnv(task, len(self.policies) * self.episodes, device=device, graph=graph,
+                                sizes=sizes, max_episode_steps=max_episode_steps)
+        self.seed = 0
+
+    @property
+    def init_seconds(self) -> float:
+        """Model upload, kernel compile/load and graph capture time."""
+        return self.env.init_seconds
+
+    def reset(self, seed: int) -> None:
+        """Reset every world; episode ``i`` of each policy starts from ``reset(seed=seed + i)``."""
+        self.seed = int(seed)
+        samples = [self.task.reset_model(np.random.default_rng(self.seed + i)) for i in range(self.episodes)]
+        self.env.reset(samples=samples * len(self.policies))
+
+    def run(self, progress: bool = True) -> list[list[EpisodeRecord]]:
+        """Step until every episode is done; one list of records per policy."""
+        env, task, n = self.env, self.task, self.episodes
+        dev, w = env.device, env.nworld
+        done = torch.zeros(w, dtype=torch.bool, device=dev)
+        returns = torch.zeros(w, dtype=torch.float64, device=dev)
+        horizon = {ref.name: torch.zeros(w, dtype=torch.float64, device=dev) for ref in self.references}
+        length = torch.zeros(w, dtype=torch.int64, device=dev)
+        success_steps = torch.zeros(w, dtype=torch.int64, device=dev)
+        terminated = torch.zeros(w, dtype=torch.bool, device=dev)
+        truncated = torch.zeros(w, dtype=torch.bool, device=dev)
+        nonfinite = torch.zeros(w, dtype=torch.bool, device=dev)
+        overflow = torch.zeros(w, dtype=torch.int32, device=dev)
+        actions = torch.zeros(w, task.act_dim, dtype=torch.float32, device=dev)
+        obs = env.obs
+
+        bar = tqdm(total=env.max_episode_steps, unit="step", desc=task.env_id, disable=not progress,
+                   dynamic_ncols=True, leave=False)
+        step = 0
+        while True:
+            active = ~done
+            n_active = int(active.sum())
+            if n_active == 0:
+                break
+            for k, policy in enumerate(self.policies):
+                chunk = policy.act_torch(obs[k * n:(k + 1) * n])
+                check_action_shape(chunk, n, task.act_dim, policy.name, task)
+                actions[k * n:(k + 1) * n] = chunk
+            bad = active & ~torch.isfinite(actions).all(dim=1)
+            if bool(bad.any()):
+                world = int(torch.nonzero(bad)[0])
+                k = world // n
+                episodes = [int(i) % n for i in torch.nonzero(bad[k * n:(k + 1) * n]).flatten()]
+                raise nonfinite_action_error(self.policies[k].name, task, step, episodes)
+
+            out = env.step(actions, active)
+            reward = torch.where(out.nonfinite, 0.0, out.reward.to(torch.float64))
+            returns += reward
+            for ref in self.references:
+                horizon[ref.name] += torch.where(env.t <= ref.episode_steps, reward, 0.0)
+            length += active
+            success_steps += out.success
+            terminated |= out.terminated & ~out.nonfinite
+            truncated |= out.truncated & ~out.nonfinite
+            nonfinite |= out.nonfinite
+            overflow |= out.overflow
+            done |= out.terminated | out.truncated | out.nonfinite
+            obs = out.obs
+            step += 1
+            bar.set_postfix_str(f"episodes done {w - n_active}/{w}", refresh=False)
+            bar.update(1)
+        bar.close()
+        env.synchronize()
+
+        host = {name: t.cpu().numpy() for name, t in (
+            ("returns", returns), ("length", length), ("success_steps", success_steps),
+            ("terminated", terminated), ("truncated", truncated), ("nonfinite", nonfinite),
+            ("overflow", overflow))}  # fmt: skip
+        capacity = env.capacity_overflow(overflow).cpu().numpy()
+        horizon_host = {name: t.cpu().numpy() for name, t in horizon.items()}
+        per_policy = []
+        for k in range(len(self.policies)):
+            records = []
+            for i in range(n):
+                j = k * n + i
+                records.append(EpisodeRecord(
+                    episode=i,
+                    seed=self.seed + i,
+                    episode_return=float(host["returns"][j]),
+                    length=int(host["length"][j]),
+                    terminated=bool(host["terminated"][j]),
+                    truncated=bool(host["truncated"][j]),
+                    success=bool(host["success_steps"][j] > 0),
+                    success_steps=int(host["success_steps"][j]),
+                    nonfinite=bool(host["nonfinite"][j]),
+                    overflow=bool(capacity[j]),
+                    overflow_flags=overflow_names(int(host["overflow"][j])),
+                    horizon_returns={name: float(v[j]) for name, v in horizon_host.items()},
+                ))
+            per_policy.append(records)
+        return per_policy
+
+
+def run_warp(
+    task: Task,
+    policies: Sequence[PolicyAdapter],
+    episodes: int,
+    seed: int,
+    device: str | None = None,
+    max_episode_steps: int | None = None,
+    graph: bool | None = None,
+    sizes: WarpSizes | None = None,
+    references: Sequence[ReferenceScore] = (),
+    progress: bool = True,
+) -> tuple[list[list[EpisodeRecord]], dict[str, float], dict[str, object]]:
+    """Evaluate the policies on one Warp batch: (records per policy, timing, config)."""
+    rollout = WarpRollout(task, policies, episodes, device=device, max_episode_steps=max_episode_steps,
+                          graph=graph, sizes=sizes, references=references)
+    start = time.perf_counter()
+    rollout.reset(seed)
+    records = rollout.run(progress=progress)
+    run_s = time.perf_counter() - start
+    timing = {"init_s": rollout.init_seconds, "run_s": run_s, "total_s": rollout.init_seconds + run_s}
+    env = rollout.env
+    config = {"worlds": env.nworld, "graph": env.uses_graph, "frame_skip": env.frame_skip,
+              "nconmax": env.sizes.nconmax, "njmax": env.sizes.njmax}
+    return records, timing, config

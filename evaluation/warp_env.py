@@ -1,0 +1,339 @@
+"""A batch of episodes as MuJoCo Warp worlds: reset, step, freeze, all on one device in torch."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass
+from typing import Iterator, Sequence
+
+import numpy as np
+import torch
+
+from evaluation.tasks.base import ResetSample, Sim, Task, TaskState, WarpSizes
+
+_STATE_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "time", "ctrl")
+"""Data fields that carry a world from one step to the next (restored for frozen worlds)."""
+
+
+def _import_warp():  # -> tuple[module, module]
+    """``(warp, mujoco_warp)``, with Warp initialised quietly."""
+    import warp as wp
+
+    if wp.config.log_level == wp.LOG_INFO:
+        wp.config.log_level = wp.LOG_WARNING  # no banner and no per-module load lines
+    import mujoco_warp as mjw
+
+    wp.init()
+    return wp, mjw
+
+
+def _overflow_bits() -> tuple[int, int]:
+    """(capacity-overflow mask, solver-iteration mask) of ``mujoco_warp.OverflowType``."""
+    _, mjw = _import_warp()
+
+    ot = mjw.OverflowType
+    iterations = int(ot.ITERATIONS | ot.LS_ITERATIONS)
+    return int(ot.ALL) & ~iterations, iterations
+
+
+def overflow_names(bits: int) -> list[str]:
+    """Names of the ``mujoco_warp.OverflowType`` bits set in ``bits``."""
+    _, mjw = _import_warp()
+    return [flag.name for flag in mjw.OverflowType if flag.value and flag.value & bits
+            and flag is not mjw.OverflowType.ALL and flag.name is not None]
+
+
+def default_warp_device() -> str:
+    """``"cuda:0"`` when Warp sees a CUDA device, else ``"cpu"``."""
+    wp, _ = _import_warp()
+    return "cuda:0" if wp.is_cuda_available() else "cpu"
+
+
+@dataclass
+class StepOutput:
+    """One batched env step. Frozen (inactive) worlds report reward 0 and all flags False.
+
+    Attributes:
+        obs: ``(nworld, obs_dim)`` observations after the step (unchanged for frozen worlds and for
+            worlds that went non-finite).
+        reward: ``(nworld,)`` rewards in the simulator dtype (float32).
+        terminated: ``(nworld,)`` Gymnasium ``terminated``.
+        truncated: ``(nworld,)`` ``TimeLimit`` truncation (``t >= max_episode_steps``).
+        success: ``(nworld,)`` the task's per-step success flag.
+        nonfinite: ``(nworld,)`` the world's state, observation or reward went NaN/inf this step;
+            its physics state was put back to the one before the step.
+        overflow: ``(nworld,)`` int32 MuJoCo Warp overflow bitmask raised during this step.
+    """
+
+    obs: torch.Tensor
+    reward: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
+    success: torch.Tensor
+    nonfinite: torch.Tensor
+    overflow: torch.Tensor
+
+
+class WarpBatchEnv:
+    """``nworld`` copies of a task on MuJoCo Warp, stepped together.
+
+    Each world has its own ``np.random.Generator`` for resets (seeded like Gymnasium's
+    ``reset(seed=...)``), its own step counter and its own task state. ``step`` takes an ``active``
+    mask: inactive worlds are frozen (their physics state, observation and task state stay as they
+    were). The ``frame_skip`` physics substeps run as one captured Warp graph where the device
+    supports capture (CUDA, and Warp's CPU device), otherwise as plain launches.
+
+    Args:
+        task: the task definition.
+        nworld: number of worlds.
+        device: Warp device (``"cuda:0"``, ``"cpu"``); ``None`` picks CUDA when available.
+        graph: capture the physics in a graph (``None``: wherever capture works).
+        deterministic: on CUDA, ask MuJoCo Warp for run-to-run deterministic contacts, constraint
+            rows and atomics (``DeterminismType.ALL``); the CPU device is deterministic anyway.
+        sizes: contact/constraint buffer sizes; defaults to ``task.warp_sizes``.
+        max_episode_steps: truncation limit; defaults to the task's (Gymnasium's ``TimeLimit``).
+    """
+
+    def __init__(
+        self,
+        task: Task,
+        nworld: int,
+        device: str | None = None,
+        graph: bool | None = None,
+        deterministic: bool = True,
+        sizes: WarpSizes | None = None,
+        max_episode_steps: int | None = None,
+    ) -> None:
+        if nworld < 1:
+            raise ValueError(f"nworld must be >= 1, got {nworld}")
+        t_start = time.perf_counter()
+        wp, mjw = _import_warp()
+        self.task = task
+        self.nworld = int(nworld)
+        self.wp_device = wp.get_device(device or default_warp_device())
+        self.device = torch.device(wp.device_to_torch(self.wp_device))
+        self.frame_skip = task.frame_skip
+        self.max_episode_steps = int(max_episode_steps or task.max_episode_steps)
+        self._capacity_mask, _ = _overflow_bits()
+        self.sizes = sizes = sizes or task.warp_sizes
+
+        self._torch_stream: torch.cuda.Stream | None = None
+        self._wp_stream = None
+        if self.wp_device.is_cuda:
+            self._torch_stream = torch.cuda.Stream(device=self.device)
+            self._wp_stream = wp.stream_from_torch(self._torch_stream)
+
+        self.mjm = task.warp_mj_model()
+        with self._scope():
+            batch_sizes = {name: self.nworld for name in task.batched_model_fields}
+            self.m = mjw.put_model(self.mjm, batch_sizes=batch_sizes or None)
+            self.m.opt.warn_overflow = 0  # overflows are reported per episode instead of printed
+            if self.wp_device.is_cuda and deterministic:
+                self.m.opt.deterministic = mjw.DeterminismType.ALL
+            self.d = mjw.make_data(self.mjm, nworld=self.nworld, nconmax=sizes.nconmax, njmax=sizes.njmax)
+            self.sim = Sim.from_warp(self.mjm, self.m, self.d)
+            self._reset_mask_wp = wp.zeros(self.nworld, dtype=bool)
+            self._reset_mask = wp.to_torch(self._reset_mask_wp)
+            self._overflow = wp.to_torch(self.d.overflow)
+            self._state_views = {name: self.sim.data(name) for name in _STATE_FIELDS}
+
+            # The first launches compile (or load) every kernel; then the substeps are captured.
+            mjw.reset_data(self.m, self.d)
+            mjw.forward(self.m, self.d)
+            self._substeps()
+            self._graph = self._capture() if graph is not False else None
+            if graph and self._graph is None:
+                raise RuntimeError(f"graph capture is not available on {self.wp_device}")
+            mjw.reset_data(self.m, self.d)
+
+        self._rngs: list[np.random.Generator | None] = [None] * self.nworld
+        self._extras: dict[str, torch.Tensor] = {}
+        self.state: TaskState = {}
+        self.t = torch.zeros(self.nworld, dtype=torch.int64, device=self.device)
+        self.obs = torch.zeros(self.nworld, task.obs_dim, dtype=torch.float32, device=self.device)
+        self.init_seconds = time.perf_counter() - t_start
+
+    # ---- device scope --------------------------------------------------------------------------
+
+    @contextlib.contextmanager
+    def _scope(self) -> Iterator[None]:
+        """Run torch and Warp work on the same device and stream (so no extra syncs are needed)."""
+        import warp as wp
+
+        with contextlib.ExitStack() as stack:
+            stack.enter_context(wp.ScopedDevice(self.wp_device))
+            if self._torch_stream is not None:
+                stack.enter_context(torch.cuda.stream(self._torch_stream))
+                stack.enter_context(wp.ScopedStream(self._wp_stream))
+            yield
+
+    def synchronize(self) -> None:
+        """Wait for all queued work of this env (for timing)."""
+        if self._torch_stream is not None:
+            self._torch_stream.synchronize()
+
+    @property
+    def uses_graph(self) -> bool:
+        """Whether the physics substeps replay a captured graph."""
+        return self._graph is not None
+
+    def _substeps(self) -> None:
+        import mujoco_warp as mjw
+
+        for _ in range(self.frame_skip):
+            mjw.step(self.m, self.d)
+
+    def _capture(self):  # -> wp.Graph | None
+        import warp as wp
+
+        try:
+            with wp.ScopedCapture(device=self.wp_device, stream=self._wp_stream) as capture:
+                self._substeps()
+        except Exception:  # noqa: BLE001 - capture is an optimisation; eager launches are exact too
+            return None
+        return capture.graph
+
+    def _physics(self) -> None:
+        import warp as wp
+
+        if self._graph is not None:
+            wp.capture_launch(self._graph, stream=self._wp_stream)
+        else:
+            self._substeps()
+
+    # ---- reset --------------------------------------------------------------------------------
+
+    def reset(
+        self,
+        seeds: int | Sequence[int | None] | None = None,
+        mask: torch.Tensor | np.ndarray | None = None,
+        samples: Sequence[ResetSample] | None = None,
+    ) -> torch.Tensor:
+        """Reset the worlds in ``mask`` (all by default) and return the observations of all worlds.
+
+        ``seeds`` follows ``gymnasium.vector`` conventions: an int ``s`` seeds world ``i`` with
+        ``s + i``; a list gives one seed (or ``None``) per world; a ``None`` seed keeps drawing from
+        the world's existing generator (a fresh random one the first time). ``samples`` skips the
+        draws and uses the given resets, one per world in the mask (for packing policies on the same
+        episodes).
+        """
+        import mujoco_warp as mjw
+
+        worlds = self._mask_to_worlds(mask)
+        if samples is None:
+            samples = [self.task.reset_model(self._generator(w, seeds)) for w in worlds]
+        elif len(samples) != len(worlds):
+            raise ValueError(f"got {len(samples)} reset samples for {len(worlds)} worlds")
+        index = torch.as_tensor(worlds, dtype=torch.int64, device=self.device)
+
+        def stacked(arrays: Sequence[np.ndarray], dtype: torch.dtype) -> torch.Tensor:
+            return torch.from_numpy(np.stack(arrays)).to(device=self.device, dtype=dtype)
+
+        with self._scope():
+            self._reset_mask.zero_()
+            self._reset_mask[index] = True
+            mjw.reset_data(self.m, self.d, reset=self._reset_mask_wp)
+            for name in self.task.batched_model_fields:
+                values = stacked([s.model_fields[name] for s in samples], torch.float32)
+                self.sim.model(name)[index] = values
+            self.sim.qpos[index] = stacked([s.qpos for s in samples], torch.float32)
+            self.sim.qvel[index] = stacked([s.qvel for s in samples], torch.float32)
+            mjw.forward(self.m, self.d)
+
+            for name in samples[0].extras:
+                values = stacked([s.extras[name] for s in samples], torch.float32 if
+                                 np.issubdtype(samples[0].extras[name].dtype, np.floating) else None)
+                if name not in self._extras:
+                    self._extras[name] = torch.zeros((self.nworld, *values.shape[1:]), dtype=values.dtype,
+                                                     device=self.device)
+                self._extras[name][index] = values
+            fresh = self.task.initial_state(self.sim, self._extras)
+            reset = self._reset_mask
+            self.state = fresh if not self.state else _where_state(reset, fresh, self.state)
+            self.t[index] = 0
+            obs = self.task.observation(self.sim, self.state, self.t).to(torch.float32)
+            self.obs = torch.where(reset[:, None], obs, self.obs)
+        return self.obs
+
+    def _mask_to_worlds(self, mask: torch.Tensor | np.ndarray | None) -> list[int]:
+        if mask is None:
+            return list(range(self.nworld))
+        mask = np.asarray(mask.cpu() if isinstance(mask, torch.Tensor) else mask, dtype=bool)
+        if mask.shape != (self.nworld,):
+            raise ValueError(f"reset mask must have shape ({self.nworld},), got {mask.shape}")
+        worlds = np.flatnonzero(mask).tolist()
+        if not worlds:
+            raise ValueError("reset mask selects no world")
+        return worlds
+
+    def _generator(self, world: int, seeds: int | Sequence[int | None] | None) -> np.random.Generator:
+        if isinstance(seeds, (int, np.integer)):
+            seed: int | None = int(seeds) + world
+        elif seeds is None:
+            seed = None
+        else:
+            if len(seeds) != self.nworld:
+                raise ValueError(f"need {self.nworld} seeds (one per world), got {len(seeds)}")
+            seed = seeds[world]
+        if seed is not None or self._rngs[world] is None:
+            self._rngs[world] = np.random.default_rng(seed)
+        return self._rngs[world]
+
+    # ---- step ---------------------------------------------------------------------------------
+
+    def step(self, action: torch.Tensor, active: torch.Tensor | None = None) -> StepOutput:
+        """Advance the active worlds by one env step with ``action`` (``(nworld, act_dim)``,
+        on this env's device); inactive worlds are left exactly as they are."""
+        task, sim = self.task, self.sim
+        with self._scope():
+            if active is None:
+                active = torch.ones(self.nworld, dtype=torch.bool, device=self.device)
+            action = action.to(device=self.device, dtype=torch.float32)
+            saved = {name: view.clone() for name, view in self._state_views.items()}
+            sim.ctrl.copy_(task.action_to_ctrl(action, sim, self.state, self.t))
+            before = task.before_step(sim, self.state)
+            self._overflow.zero_()
+            self._physics()
+
+            t_next = self.t + active.to(torch.int64)
+            tr = task.transition(sim, action, before, self.state, t_next)
+            obs = task.observation(sim, tr.state, t_next).to(torch.float32)
+            reward = tr.reward.to(torch.float32)
+            nonfinite = (
+                ~torch.isfinite(sim.qpos).all(dim=1)
+                | ~torch.isfinite(sim.qvel).all(dim=1)
+                | ~torch.isfinite(obs).all(dim=1)
+                | ~torch.isfinite(reward)
+            ) & active
+            restore = ~active | nonfinite
+            for name, view in self._state_views.items():
+                view.copy_(_where(restore, saved[name], view))
+            self.state = _where_state(active, tr.state, self.state)
+            self.obs = torch.where((active & ~nonfinite)[:, None], obs, self.obs)
+            self.t = t_next
+            return StepOutput(
+                obs=self.obs,
+                reward=torch.where(active, reward, torch.zeros_like(reward)),
+                terminated=tr.terminated & active,
+                truncated=(t_next >= self.max_episode_steps) & active,
+                success=tr.success & active,
+                nonfinite=nonfinite,
+                overflow=torch.where(active, self._overflow, torch.zeros_like(self._overflow)),
+            )
+
+    def capacity_overflow(self, bits: torch.Tensor) -> torch.Tensor:
+        """True where ``bits`` has a buffer-capacity overflow (constraints or contacts dropped);
+        solver iteration limits are not counted (MuJoCo C hits them silently too)."""
+        return (bits & self._capacity_mask) != 0
+
+
+def _where(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Per-world select: ``mask`` (nworld,) broadcast over the trailing dims of ``a``/``b``."""
+    return torch.where(mask.view(-1, *([1] * (a.dim() - 1))), a, b)
+
+
+def _where_state(mask: torch.Tensor, new: TaskState, old: TaskState) -> TaskState:
+    if not old:
+        return dict(new)
+    return {key: _where(mask, value, old[key]) if key in old else value for key, value in new.items()}

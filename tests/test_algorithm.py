@@ -1,0 +1,161 @@
+"""The YOEO update math: losses by hand, batched ensembles, and what each stage must learn."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from yoeo_policies.algorithm import YOEOLearner, quantile_huber_loss, soft_upper_bound
+from yoeo_policies.config import YOEOConfig
+from yoeo_policies.data.episodes import Episode, EpisodeDataset
+from yoeo_policies.data.nstep import NStepSampler
+from yoeo_policies.nn import EnsembleMLP
+
+
+def small_config(**overrides) -> YOEOConfig:
+    config = YOEOConfig(**overrides)
+    config.value.hidden = (64, 64)
+    config.action_value.hidden = (64, 64)
+    config.actor.hidden = (64, 64)
+    return config
+
+
+def test_quantile_huber_loss_by_hand():
+    taus = torch.tensor([[[0.3]]])
+    # delta = +2 (target above): weight tau = 0.3, Huber(2) = 2 - 0.5 = 1.5
+    above = quantile_huber_loss(torch.tensor([[[0.0]]]), torch.tensor([[[2.0]]]), taus, kappa=1.0)
+    assert above.item() == pytest.approx(0.3 * 1.5)
+    # delta = -0.5 (target below): weight 1 - tau = 0.7, Huber(-0.5) = 0.125
+    below = quantile_huber_loss(torch.tensor([[[0.0]]]), torch.tensor([[[-0.5]]]), taus, kappa=1.0)
+    assert below.item() == pytest.approx(0.7 * 0.125)
+    # sum over prediction levels, mean over target samples
+    both = quantile_huber_loss(torch.tensor([[[0.0, 0.0]]]), torch.tensor([[[2.0, -0.5]]]),
+                               torch.tensor([[[0.3, 0.3]]]), kappa=1.0)
+    assert both.item() == pytest.approx(2 * (0.3 * 1.5 + 0.7 * 0.125) / 2)
+
+
+def test_soft_upper_bound_is_the_papers_log_sum_exp():
+    bound = torch.tensor([[1.0]])
+    q = torch.tensor([[[0.5, -1.0, 2.0]]])
+    expected = math.log(math.exp(1.0) + math.exp(0.5) + math.exp(-1.0) + math.exp(2.0))
+    assert soft_upper_bound(bound, q, 1.0).item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_ensemble_members_are_independent_networks():
+    torch.manual_seed(0)
+    net = EnsembleMLP(3, 4, (8,), 2, "swish")
+    x = torch.randn(3, 5, 4)
+    out = net(x)
+    for e in range(3):
+        h = torch.nn.functional.silu(x[e] @ net.layers[0].weight[e] + net.layers[0].bias[e])
+        manual = h @ net.layers[1].weight[e] + net.layers[1].bias[e]
+        torch.testing.assert_close(out[e], manual)
+    out[1].sum().backward()
+    assert net.layers[0].weight.grad[0].abs().sum() == 0
+    assert net.layers[0].weight.grad[2].abs().sum() == 0
+    assert net.layers[0].weight.grad[1].abs().sum() > 0
+
+
+def binomial_chain(episodes: int = 400, length: int = 3, seed: int = 0) -> EpisodeDataset:
+    """State = one-hot time step, reward ~ Bernoulli(0.5), terminal after ``length`` steps."""
+    rng = np.random.default_rng(seed)
+    eye = np.eye(length + 1, dtype=np.float32)
+    eps = []
+    for _ in range(episodes):
+        done = np.zeros(length, bool)
+        done[-1] = True
+        eps.append(Episode(eye, np.zeros((length, 1), np.float32), 10.0 * rng.integers(0, 2, length).astype(np.float32),
+                           done, np.zeros(length, bool)))
+    return EpisodeDataset(eps, dataset_id="binomial-chain")
+
+
+def test_value_distribution_recovers_binomial_return_quantiles():
+    """From t=0 the return is 10 x Binomial(3, 1/2): quantiles 0 / 10 / 20 / 30 at tau 0.06 / 0.3 / 0.7 / 0.94.
+
+    Rewards are 0 or 10 so that the Huber region (kappa = 1) is small against the gaps between atoms; learning goes
+    through one-step distributional TD (n = 1), so the test fails if bootstrapping from the target is wrong.
+    """
+    torch.manual_seed(0)
+    config = small_config(n_step=1, gamma=1.0)
+    config.value.ensemble_size = 2
+    config.value.lr = 1e-3
+    sampler = NStepSampler(binomial_chain(), n=1, gamma=1.0)
+    learner = YOEOLearner(4, 1, config)
+    for _ in range(2000):
+        learner.value_step(sampler.sample(64, 2))
+    start = torch.tensor([[1.0, 0.0, 0.0, 0.0]])
+    for tau, expected in ((0.06, 0.0), (0.3, 10.0), (0.7, 20.0), (0.94, 30.0)):
+        got = learner.value.quantile(start, tau).squeeze(1)
+        assert torch.all((got - expected).abs() < 2.5), (tau, got)
+    # the last state before the terminal: one reward of 0 or 10
+    last = torch.tensor([[0.0, 0.0, 1.0, 0.0]])
+    assert torch.all(learner.value.quantile(last, 0.25).abs() < 1.5)
+    assert torch.all((learner.value.quantile(last, 0.75) - 10).abs() < 1.5)
+
+
+def linear_bandit(samples: int = 2000, seed: int = 0) -> EpisodeDataset:
+    """One-step terminal episodes, a constant state s = 1, data actions in [-0.3, 0.3] and reward = 10 x action.
+
+    An unregularised Q extrapolates the slope to out-of-data actions (Q(0.9) ~ 9 > max data return 3).
+    """
+    rng = np.random.default_rng(seed)
+    eps = []
+    for _ in range(samples):
+        a = rng.uniform(-0.3, 0.3)
+        eps.append(Episode(np.ones((2, 1), np.float32), np.array([[a]], np.float32), np.array([10 * a], np.float32),
+                           np.array([True]), np.array([False])))
+    return EpisodeDataset(eps, dataset_id="linear-bandit")
+
+
+@functools.lru_cache(maxsize=None)
+def train_bandit_q(regularizer_weight: float) -> YOEOLearner:
+    torch.manual_seed(0)
+    config = small_config(n_step=1)
+    config.value.ensemble_size = config.action_value.ensemble_size = 2
+    config.value.lr = 1e-3
+    config.action_value.regularizer_weight = regularizer_weight
+    sampler = NStepSampler(linear_bandit(), n=1)
+    learner = YOEOLearner(1, 1, config)
+    for _ in range(800):
+        learner.value_step(sampler.sample(100, 2))
+    for _ in range(1000):
+        learner.action_value_step(sampler.sample(100, 2))
+    return learner
+
+
+def test_regulariser_keeps_out_of_data_q_below_the_y_bound_and_data_q_on_target():
+    state = torch.ones(1, 1)
+    ood = torch.tensor([[0.9]])
+    plain = train_bandit_q(0.0)
+    pessimistic = train_bandit_q(0.1)  # the paper's lambda
+    bound = pessimistic.value.quantile(state, 0.9)  # the 0.9 quantile of U(-3, 3) is 2.4
+    assert torch.all((bound > 1.5) & (bound < 2.8)), bound  # Huber smoothing pulls it in a little
+    # without R, Q generalises the slope past the data: the failure the regulariser exists for
+    assert plain.q.min_members(state, ood).item() > 4.0
+    assert pessimistic.q.min_members(state, ood).item() < bound.min().item()
+    # on data actions Q stays near the supervised target r = 10 a
+    for a in (-0.2, 0.0, 0.2):
+        q = pessimistic.q.all_members(state, torch.tensor([[a]]))
+        assert torch.all((q - 10 * a).abs() < 0.5), (a, q)
+
+
+def test_actor_climbs_min_ensemble_q():
+    learner = train_bandit_q(0.1)
+    action = learner.actor(torch.ones(1, 1)).item()
+    # the best in-support action is the top of the data range; the actor must not run off to the box edge
+    assert 0.1 < action < 0.5
+
+
+def test_config_rejects_unknown_and_inconsistent_fields():
+    with pytest.raises(ValueError, match="unknown ValueConfig field"):
+        YOEOConfig.from_dict({"value": {"ensemble": 3}})
+    with pytest.raises(ValueError, match="paired with Y_e"):
+        YOEOConfig.from_dict({"value": {"ensemble_size": 3}, "action_value": {"ensemble_size": 5}})
+    assert YOEOConfig.for_dataset("hopper-medium-expert-v2").action_value.regularizer_weight == 1.0
+    assert YOEOConfig.for_dataset("hopper-medium-v2").action_value.regularizer_weight == 0.1
+    config = YOEOConfig()
+    assert YOEOConfig.from_dict(config.to_dict()) == config

@@ -1,0 +1,185 @@
+"""The ``yoeo`` command line: ``train``, ``evaluate`` and ``quickstart`` (the README's main job)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from .config import YOEOConfig
+
+
+def _load_dataset(spec: str, download: bool):
+    """Resolve ``--dataset``: an HDF5 path (``*.hdf5``/``*.h5``), ``synthetic:hopper[:STEPS]``, or a Minari id."""
+    from .data import sources
+
+    path = Path(spec)
+    if path.suffix in (".hdf5", ".h5"):
+        return sources.load_d4rl_hdf5(path)
+    if spec.startswith("synthetic:"):
+        from .data.synthetic import collect_hopper_dataset
+
+        parts = spec.split(":")
+        if parts[1] != "hopper":
+            raise ValueError(f"unknown synthetic dataset {spec!r}; known: synthetic:hopper[:STEPS]")
+        steps = int(parts[2]) if len(parts) > 2 else 5000
+        return collect_hopper_dataset(num_steps=steps, seed=0)
+    return sources.load_minari(spec, download=download)
+
+
+def _env_spaces(env_id: str | None):
+    if not env_id:
+        return None, None
+    import gymnasium as gym
+
+    from .compat import patch_gymnasium_robotics_kitchen
+
+    patch_gymnasium_robotics_kitchen()
+    if env_id.startswith(("AdroitHand", "FrankaKitchen")):
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+    env = gym.make(env_id)
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
+def _config_from_args(args: argparse.Namespace, dataset_id: str) -> YOEOConfig:
+    config = YOEOConfig.for_dataset(dataset_id, seed=args.seed)
+    if args.config:
+        config = YOEOConfig.from_dict(json.loads(Path(args.config).read_text()))
+    if args.value_steps is not None:
+        config.value.steps = args.value_steps
+    if args.q_steps is not None:
+        config.action_value.steps = args.q_steps
+    if args.regularizer_weight is not None:
+        config.action_value.regularizer_weight = args.regularizer_weight
+    config.validate()
+    return config
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .trainer import train
+
+    dataset = _load_dataset(args.dataset, args.download)
+    observation_space, action_space = _env_spaces(args.env_id or dataset.env_id)
+    config = _config_from_args(args, dataset.dataset_id)
+    result = train(dataset, config, out_dir=args.out, device=args.device,
+                   observation_space=observation_space, action_space=action_space)
+    print(json.dumps({"out": str(result.out_dir), "timings": result.timings,
+                      "stage1_value_vs_mc": result.diagnostics["stage1"]["ensemble_mean"],
+                      "stage2_q_vs_mc": result.diagnostics["stage2"]["on_policy_min_q"]}, indent=2))
+    return 0
+
+
+def _load_any_policy(path: str, kind: str):
+    from .policies import ActorPolicy, NonParametricPolicy
+
+    directory = Path(path)
+    if (directory / "checkpoint").is_dir():
+        directory = directory / "checkpoint"
+    cls = NonParametricPolicy if kind == "nonparametric" else ActorPolicy
+    return cls.from_pretrained(directory)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    import evaluation
+
+    policy = _load_any_policy(args.policy, args.policy_kind)
+    task = args.task or policy.env_id
+    result = evaluation.evaluate(policy, task, episodes=args.episodes, backend=args.backend, seed=args.seed,
+                                 results_path=args.out)
+    print(result.table())
+    return 0
+
+
+def cmd_quickstart(args: argparse.Namespace) -> int:
+    """Collect a small Hopper-v5 dataset, train a small YOEO on it, evaluate both policies, print the scores."""
+    import evaluation
+
+    from .data.synthetic import collect_hopper_dataset
+    from .policies import policies_from_learner
+    from .trainer import train
+
+    out = Path(args.out)
+    print(f"[1/3] collecting {args.transitions} Hopper-v5 transitions with a noisy scripted policy (MuJoCo C)")
+    dataset = collect_hopper_dataset(num_steps=args.transitions, seed=args.seed)
+    returns = dataset.episode_returns()
+    print(f"      {len(dataset)} episodes, mean return {returns.mean():.1f}")
+    observation_space, action_space = _env_spaces("Hopper-v5")
+    config = YOEOConfig(seed=args.seed)
+    config.value.steps, config.action_value.steps = args.steps, args.steps
+    config.log_interval = max(1, args.steps // 20)
+    print(f"[2/3] training YOEO: {args.steps} stage-1 + {args.steps} stage-2 steps on {args.device}")
+    result = train(dataset, config, out_dir=out, device=args.device,
+                   observation_space=observation_space, action_space=action_space)
+    actor, nonparametric, _ = policies_from_learner(result.learner, dataset, "Hopper-v5",
+                                                    observation_space, action_space)
+    print(f"[3/3] evaluating for {args.episodes} episodes ({args.backend} backend)")
+    summary = {}
+    for name, policy in (("actor", actor), ("non-parametric", nonparametric)):
+        res = evaluation.evaluate(policy, "Hopper-v5", episodes=args.episodes, backend=args.backend,
+                                  seed=args.seed, results_path=out / f"eval_{name}.json")
+        print(f"--- YOEO {name} policy")
+        print(res.table())
+        summary[name] = res
+    print(f"data: mean episode return {returns.mean():.1f}; outputs in {out}/ "
+          "(checkpoint/, diagnostics.png, stage*_metrics.csv, eval_*.json)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="yoeo", description="YOEO offline RL: train, evaluate, quickstart")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("train", help="train YOEO on an offline dataset and write a checkpoint directory")
+    p.add_argument("--dataset", required=True, help="Minari id, D4RL HDF5 path, or synthetic:hopper[:STEPS]")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--env-id", default=None, help="Gymnasium env id (default: the dataset's)")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--config", default=None, help="JSON file with a full YOEOConfig")
+    p.add_argument("--value-steps", type=int, default=None, help="stage-1 steps (default 1M)")
+    p.add_argument("--q-steps", type=int, default=None, help="stage-2 steps (default 1M)")
+    p.add_argument("--regularizer-weight", type=float, default=None, help="lambda (default 0.1, 1.0 medium-expert)")
+    p.add_argument("--download", action="store_true", help="allow downloading a Minari dataset")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="evaluate a checkpoint for N episodes")
+    p.add_argument("policy", help="training output or checkpoint directory")
+    p.add_argument("--task", default=None, help="Gymnasium task id (default: the policy's env)")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--backend", default="auto", choices=["auto", "warp", "gymnasium"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--policy-kind", default="actor", choices=["actor", "nonparametric"])
+    p.add_argument("--out", default=None, help="results JSON path")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("quickstart", help="end-to-end demo on a small self-made Hopper dataset (CPU, offline)")
+    p.add_argument("--out", default="runs/quickstart")
+    p.add_argument("--transitions", type=int, default=5000)
+    p.add_argument("--steps", type=int, default=2000, help="gradient steps per stage")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--backend", default="gymnasium", choices=["auto", "warp", "gymnasium"])
+    p.add_argument("--device", default="auto")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_quickstart)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError, KeyError) as error:
+        print(f"yoeo {args.command}: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
