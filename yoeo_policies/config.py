@@ -61,7 +61,7 @@ class NonParametricConfig:
     """The non-parametric policy pi~: argmax of min-ensemble Q over the actions of the nearest dataset states."""
 
     num_neighbours: int = 100  # nearest dataset states whose actions are the candidates
-    index: Literal["auto", "exact", "hnsw"] = "auto"  # exact on CUDA, HNSW (approximate) on the CPU
+    index: Literal["auto", "exact", "ivf", "hnsw"] = "auto"  # exact on CUDA, faiss IVF (approximate) on the CPU
 
 
 @dataclass
@@ -107,7 +107,8 @@ class YOEOConfig:
             (self.action_value.regularizer_temperature > 0, "action_value.regularizer_temperature must be > 0"),
             (self.actor.aggregation in ("min", "mean"), "actor.aggregation must be 'min' or 'mean'"),
             (self.nonparametric.num_neighbours >= 1, "nonparametric.num_neighbours must be >= 1"),
-            (self.nonparametric.index in ("auto", "exact", "hnsw"), "nonparametric.index must be auto/exact/hnsw"),
+            (self.nonparametric.index in ("auto", "exact", "ivf", "hnsw"),
+             "nonparametric.index must be auto, exact, ivf or hnsw"),
             (self.capture in ("auto", "cuda-graph", "none"), "capture must be auto, cuda-graph or none"),
             (self.value.steps >= 0 and self.action_value.steps >= 0, "steps must be >= 0"),
             (self.log_interval >= 1, "log_interval must be >= 1"),

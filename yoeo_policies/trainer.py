@@ -221,14 +221,13 @@ def _finite(obj: Any) -> Any:
 
 def _save(out_path: Path, learner: YOEOLearner, dataset: EpisodeDataset, config: YOEOConfig,
           observation_space: Any, action_space: Any, timings: dict[str, float]) -> None:
-    from .checkpoint import save_checkpoint  # noqa: PLC0415  (checkpoint imports policies lazily)
+    from .checkpoint import CheckpointMetadata, DatasetRecord, save_checkpoint
 
-    save_checkpoint(out_path / "checkpoint", learner, {
-        "env_id": dataset.env_id,
-        "observation_space": observation_space,
-        "action_space": action_space,
-        "adapter": dataset.adapter,
-        "dataset": {"id": dataset.dataset_id, "sha256": dataset.sha256(),
-                    "num_transitions": dataset.num_transitions, "source": dataset.metadata.get("source")},
-        "training": {"stage1_steps": config.value.steps, "stage2_steps": config.action_value.steps, **timings},
-    })
+    save_checkpoint(out_path / "checkpoint", learner, CheckpointMetadata(
+        env_id=dataset.env_id,
+        observation_space=observation_space,
+        action_space=action_space,
+        adapter=dict(dataset.adapter),
+        dataset=DatasetRecord.from_dataset(dataset),
+        training={"stage1_steps": config.value.steps, "stage2_steps": config.action_value.steps, **timings},
+    ))

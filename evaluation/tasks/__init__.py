@@ -24,6 +24,7 @@ TASKS: dict[str, str] = {
     "FrankaKitchen-v1": "evaluation.tasks.franka_kitchen:FrankaKitchen",
 }
 """Gymnasium id -> ``"module:Class"`` of its task definition."""
+TASKS["FrankaKitchen-v1"] = "evaluation.tasks.kitchen:FrankaKitchen"  # the kitchen task lives in kitchen.py
 
 ALIASES: dict[str, str] = {
     "hopper": "Hopper-v5",

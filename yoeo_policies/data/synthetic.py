@@ -102,7 +102,8 @@ def collect_hopper_dataset(
         dataset_id=f"synthetic/hopper-{policy}-seed{seed}-steps{num_steps}",
         adapter=IdentityAdapter(int(episodes[0].observations.shape[1])).to_json(),
         metadata={
-            "source": "synthetic",
+            "loaded_from": {"format": "synthetic", "generator": "collect_hopper_dataset", "policy": policy,
+                            "seed": seed, "num_steps": num_steps, "noise_range": [low, high]},
             "generator": "collect_hopper_dataset",
             "policy": policy,
             "seed": seed,
@@ -171,7 +172,8 @@ def contextual_bandit_dataset(
         dataset_id=f"synthetic/contextual-bandit-seed{seed}-n{num_samples}",
         adapter=IdentityAdapter(2).to_json(),
         metadata={
-            "source": "synthetic",
+            "loaded_from": {"format": "synthetic", "generator": "contextual_bandit_dataset", "seed": seed,
+                            "num_samples": num_samples, "cluster_std": cluster_std, "reward_noise": reward_noise},
             "generator": "contextual_bandit_dataset",
             "seed": seed,
             "num_samples": num_samples,

@@ -1,0 +1,110 @@
+"""Adroit tasks on MuJoCo Warp (Warp's CPU device, a few worlds) vs. the gymnasium-robotics envs.
+
+Actions are a fixed smooth open-loop policy (per-world sinusoids): per-step uniform noise slams the
+fingers into the objects and makes the float64 reference itself chaotic (a 1e-7 qpos perturbation of
+MuJoCo C grows to ~1e-4 in 100 Door steps), which would test the chaos, not the port.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import gymnasium as gym
+import gymnasium_robotics
+import numpy as np
+import pytest
+import torch
+
+from evaluation.tasks import get_task
+
+gym.register_envs(gymnasium_robotics)
+pytestmark = pytest.mark.slow
+
+SEEDS = [10, 11, 12]
+
+
+def smooth_actions(nworld: int, act_dim: int, nsteps: int, amplitude: float, seed: int = 0) -> np.ndarray:
+    """``(nsteps, nworld, act_dim)`` float32 sinusoids with periods of 20-60 steps."""
+    rng = np.random.default_rng(seed)
+    period = rng.uniform(20, 60, size=(nworld, act_dim))
+    phase = rng.uniform(0, 2 * np.pi, size=(nworld, act_dim))
+    t = np.arange(nsteps)[:, None, None]
+    return (amplitude * np.sin(2 * np.pi * t / period + phase)).astype(np.float32)
+
+
+@cache
+def warp_env(name: str, nworld: int = len(SEEDS)):
+    from evaluation.warp_env import WarpBatchEnv
+
+    return WarpBatchEnv(get_task(name), nworld=nworld, device="cpu")
+
+
+def rollout(name: str, actions: np.ndarray, seeds: list[int]) -> dict[str, np.ndarray]:
+    """Run gym and Warp side by side; per-step max |obs|/|reward| errors and both returns."""
+    wenv = warp_env(name, len(seeds))
+    task = wenv.task
+    envs = [task.make_env() for _ in seeds]
+    gym_obs = np.stack([e.reset(seed=s)[0] for e, s in zip(envs, seeds)])
+    warp_obs = wenv.reset(seeds=seeds).numpy()
+    out = {"reset_obs": np.abs(gym_obs - warp_obs).max(), "obs": [], "reward": [], "flags": 0}
+    returns = np.zeros((2, len(seeds)))
+    for a in actions:
+        step = wenv.step(torch.from_numpy(a))
+        results = [e.step(a[i]) for i, e in enumerate(envs)]
+        obs = np.stack([r[0] for r in results])
+        reward = np.array([r[1] for r in results])
+        success = np.array([r[4]["success"] for r in results])
+        truncated = np.array([r[3] for r in results])
+        terminated = np.array([r[2] for r in results])
+        out["obs"].append(np.abs(obs - step.obs.numpy()).max())
+        out["reward"].append(np.abs(reward - step.reward.numpy()).max())
+        out["flags"] += int((success != step.success.numpy()).sum() + (truncated != step.truncated.numpy()).sum()
+                            + (terminated != step.terminated.numpy()).sum())
+        assert not step.overflow.any() and not step.nonfinite.any()
+        returns += np.stack([reward, step.reward.numpy()])
+    out["obs"], out["reward"] = np.array(out["obs"]), np.array(out["reward"])
+    out["returns"] = returns
+    return out
+
+
+@pytest.mark.parametrize("name", ["door", "hammer", "pen", "relocate"])
+def test_warp_reset_matches_gym(name: str) -> None:
+    wenv = warp_env(name)
+    task = wenv.task
+    envs = [task.make_env() for _ in SEEDS]
+    gym_obs = np.stack([e.reset(seed=s)[0] for e, s in zip(envs, SEEDS)])
+    warp_obs = wenv.reset(seeds=SEEDS).numpy()
+    np.testing.assert_allclose(warp_obs, gym_obs, rtol=0, atol=2e-6)
+    for i, env in enumerate(envs):
+        for field in task.batched_model_fields:
+            expected = getattr(env.unwrapped.model, field).astype(np.float32)
+            np.testing.assert_array_equal(wenv.sim.model(field)[i].numpy(), expected)
+        np.testing.assert_array_equal(wenv.sim.qpos[i].numpy(), env.unwrapped.data.qpos.astype(np.float32))
+        assert not wenv.sim.qvel[i].any()
+
+
+@pytest.mark.parametrize("name", ["door", "relocate"])
+def test_warp_parity_full_episode(name: str) -> None:
+    """Door, Relocate: a whole 200-step episode within float32-level drift (measured max 1.8e-4 / 8e-5)."""
+    task = warp_env(name).task
+    out = rollout(name, smooth_actions(len(SEEDS), task.act_dim, 200, 0.7), SEEDS)
+    assert out["reset_obs"] < 2e-6
+    assert out["obs"][:20].max() < 5e-5, out["obs"][:20]
+    assert out["obs"].max() < 1e-3, out["obs"].max()
+    assert out["reward"].max() < 1e-4, out["reward"].max()
+    assert out["flags"] == 0  # success, terminated and truncated (at step 200) agree every step
+
+
+@pytest.mark.parametrize("name", ["hammer", "pen"])
+def test_warp_parity_short_horizon_and_returns(name: str) -> None:
+    """Pen, Hammer: MuJoCo Warp's cylinder multi-contact differs from MuJoCo C (see the module docs of
+    adroit_common), so trajectories agree over a short horizon only; returns of a fixed policy agree in
+    distribution."""
+    task = warp_env(name).task
+    actions = smooth_actions(len(SEEDS), task.act_dim, 200, 0.7)
+    out = rollout(name, actions, SEEDS)
+    assert out["obs"][:10].max() < 1e-3, out["obs"][:10]
+    assert out["flags"] <= 2 * len(SEEDS)  # success flips near the thresholds
+    gym_returns, warp_returns = out["returns"]
+    scale = np.abs(gym_returns).mean() + 1.0
+    assert abs(gym_returns.mean() - warp_returns.mean()) < 0.1 * scale, out["returns"]

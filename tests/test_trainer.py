@@ -1,0 +1,89 @@
+"""`train` end to end: what it writes, and that both YOEO policies find the best in-support action."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from yoeo_policies import YOEOConfig, train
+from yoeo_policies.data import collect_hopper_dataset, contextual_bandit_dataset
+from yoeo_policies.data.synthetic import contextual_bandit_best_action, contextual_bandit_reward
+from yoeo_policies.policies import ActorPolicy, NonParametricPolicy, policies_from_learner
+
+
+def tiny_config(steps: int, **overrides) -> YOEOConfig:
+    config = YOEOConfig(**overrides)
+    config.value.hidden = config.action_value.hidden = config.actor.hidden = (64, 64)
+    config.value.ensemble_size = config.action_value.ensemble_size = 2
+    config.value.steps = config.action_value.steps = steps
+    config.log_interval = max(1, steps // 4)
+    return config
+
+
+@pytest.fixture(scope="module")
+def bandit_run():
+    torch.manual_seed(0)
+    dataset = contextual_bandit_dataset(num_samples=2000, seed=0)
+    config = tiny_config(1500, n_step=1)
+    config.value.lr = 1e-3
+    config.nonparametric.num_neighbours = 30
+    result = train(dataset, config, device="cpu", progress=False)
+    return dataset, result
+
+
+def test_both_policies_choose_the_best_in_support_action_where_cloning_does_not(bandit_run):
+    dataset, result = bandit_run
+    actor, nonparametric, critic = policies_from_learner(result.learner, dataset, None, None, None)
+    states = np.array([[-0.7, 0.3], [-0.4, -0.8], [0.5, 0.1], [0.8, -0.5], [0.3, 0.9]], np.float32)
+    best = contextual_bandit_best_action(states)
+    cloned = dataset.state_action_pairs()[1].mean(0, keepdims=True).repeat(len(states), 0)  # BC's mean action
+    assert np.all(contextual_bandit_reward(states, cloned) < 0.1)
+    for policy in (actor, nonparametric):
+        actions = policy.act(states)
+        assert np.all(np.abs(actions - best) < 0.2), (type(policy).__name__, actions.ravel())
+        assert np.all(contextual_bandit_reward(states, actions) > 0.6)
+    # the critic ranks the best cluster above the others
+    q = critic.min_q(states, best)
+    for other in (-best, np.zeros_like(best)):
+        assert np.all(q > critic.min_q(states, other))
+
+
+def test_training_writes_config_metrics_diagnostics_and_a_loadable_checkpoint(tmp_path):
+    dataset = collect_hopper_dataset(num_steps=400, seed=1)
+    env = gym.make("Hopper-v5")
+    config = tiny_config(12)
+    config.diagnostics_states = 200
+    result = train(dataset, config, out_dir=tmp_path, device="cpu", progress=False,
+                   observation_space=env.observation_space, action_space=env.action_space)
+    written = json.loads((tmp_path / "train_config.json").read_text())
+    assert YOEOConfig.from_dict(written["yoeo"]) == config
+    assert written["dataset_sha256"] == dataset.sha256()
+    for stage in ("stage1", "stage2"):
+        rows = list(csv.DictReader(open(tmp_path / f"{stage}_metrics.csv")))
+        assert [int(float(r["step"])) for r in rows] == [3, 6, 9, 12]
+        assert all(np.isfinite(float(v)) for r in rows for v in r.values())
+    report = json.loads((tmp_path / "diagnostics.json").read_text())
+    assert report["stage1"]["ensemble_mean"]["states"] == 200
+    assert set(report["stage2"]["on_policy_min_q"]) >= {"correlation", "bias", "rmse"}
+    assert (tmp_path / "diagnostics.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    obs, _ = env.reset(seed=3)
+    actor = ActorPolicy.from_pretrained(tmp_path / "checkpoint")
+    assert actor.env_id == "Hopper-v5"
+    expected = ActorPolicy(result.learner, metadata=actor.metadata)(obs)
+    np.testing.assert_array_equal(actor(obs), expected)
+    assert env.action_space.contains(actor(obs))
+    nonparametric = NonParametricPolicy.from_pretrained(tmp_path / "checkpoint", dataset=dataset)
+    assert nonparametric(obs).shape == (3,)
+
+
+def test_training_refuses_actions_outside_the_action_space():
+    dataset = contextual_bandit_dataset(num_samples=20)
+    narrow = gym.spaces.Box(-0.5, 0.5, (1,), np.float32)
+    with pytest.raises(ValueError, match="outside the action bounds"):
+        train(dataset, tiny_config(1), device="cpu", progress=False, action_space=narrow)
