@@ -92,7 +92,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     policy = _load_any_policy(args.policy, args.policy_kind)
     task = args.task or policy.env_id
     result = evaluation.evaluate(policy, task, episodes=args.episodes, backend=args.backend, seed=args.seed,
-                                 results_path=args.out)
+                                 output=args.out)
     print(result.table())
     return 0
 
@@ -119,16 +119,13 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
                    observation_space=observation_space, action_space=action_space)
     actor, nonparametric, _ = policies_from_learner(result.learner, dataset, "Hopper-v5",
                                                     observation_space, action_space)
-    print(f"[3/3] evaluating for {args.episodes} episodes ({args.backend} backend)")
-    summary = {}
-    for name, policy in (("actor", actor), ("non-parametric", nonparametric)):
-        res = evaluation.evaluate(policy, "Hopper-v5", episodes=args.episodes, backend=args.backend,
-                                  seed=args.seed, results_path=out / f"eval_{name}.json")
-        print(f"--- YOEO {name} policy")
-        print(res.table())
-        summary[name] = res
+    print(f"[3/3] evaluating both policies for {args.episodes} episodes each ({args.backend} backend)")
+    results = evaluation.evaluate_many({"yoeo-actor": actor, "yoeo-nonparametric": nonparametric}, "Hopper-v5",
+                                       episodes=args.episodes, backend=args.backend, seed=args.seed,
+                                       output=out / "eval_results.json")
+    print(evaluation.table(results))
     print(f"data: mean episode return {returns.mean():.1f}; outputs in {out}/ "
-          "(checkpoint/, diagnostics.png, stage*_metrics.csv, eval_*.json)")
+          "(checkpoint/, diagnostics.png, stage*_metrics.csv, eval_results.json)")
     return 0
 
 
@@ -162,8 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("quickstart", help="end-to-end demo on a small self-made Hopper dataset (CPU, offline)")
     p.add_argument("--out", default="runs/quickstart")
     p.add_argument("--transitions", type=int, default=5000)
-    p.add_argument("--steps", type=int, default=2000, help="gradient steps per stage")
-    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--steps", type=int, default=1000, help="gradient steps per stage")
+    p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--backend", default="gymnasium", choices=["auto", "warp", "gymnasium"])
     p.add_argument("--device", default="auto")
     p.add_argument("--seed", type=int, default=0)
