@@ -102,6 +102,11 @@ def test_warp_model_duplicates_repeated_pair(task_cls) -> None:
     assert warp_model.geom_contype[ghost] == warp_model.geom_conaffinity[ghost] == 0
     for name in ("body_mass", "body_inertia", "actuator_gainprm", "actuator_biasprm"):
         np.testing.assert_array_equal(getattr(warp_model, name), getattr(env_model, name))
+    # MuJoCo Warp is told to use the primitive box-box collider (MuJoCo C always does); in MuJoCo C
+    # the flag would switch convex pairs to libccd, so clear it for the C-side check below
+    nativeccd = int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)
+    assert warp_model.opt.disableflags & nativeccd and not env_model.opt.disableflags & nativeccd
+    warp_model.opt.disableflags &= ~nativeccd
     # contact behaviour in MuJoCo C is unchanged by the ghost geom
     d_env, d_warp = mujoco.MjData(env_model), mujoco.MjData(warp_model)
     rng = np.random.default_rng(0)

@@ -83,28 +83,32 @@ def test_warp_reset_matches_gym(name: str) -> None:
         assert not wenv.sim.qvel[i].any()
 
 
-@pytest.mark.parametrize("name", ["door", "relocate"])
-def test_warp_parity_full_episode(name: str) -> None:
-    """Door, Relocate: a whole 200-step episode within float32-level drift (measured max 1.8e-4 / 8e-5)."""
+# Steps over which trajectories must agree to float32-level drift, and the bound. Beyond them, MuJoCo
+# Warp's cylinder multi-contact (cylinder-box / cylinder-capsule pairs: Door's handle and frame posts,
+# the pen, the hammer head) differs from MuJoCo C at contact onset, e.g. Door seed 10 step 46-47:
+# C 2 then 1 palm/handle contacts (dist -7.2e-3, -1.33e-2), Warp 2 and 2 (-1.21e-2, -1.02e-2),
+# one-step qvel error 5.5. Relocate's ball (sphere) and table (box) have no such pairs.
+# Pen and Hammer make that first contact when the object lands (step 4-6), hence their short horizon;
+# measured over 20 steps (seeds 10-12): obs error 0.16 (Hammer, its clipped qvel at the impact of the
+# head on the table) / 2.4e-3 (Pen); reward error < 4e-5 for both.
+STRICT = {"relocate": (200, 1e-3), "door": (30, 2e-4), "hammer": (4, 1e-5), "pen": (3, 1e-5)}
+SHORT = {"hammer": (20, 0.5, 1e-3), "pen": (20, 1e-2, 1e-3)}
+
+
+@pytest.mark.parametrize("name", ["door", "hammer", "pen", "relocate"])
+def test_warp_parity(name: str) -> None:
+    """Per-step agreement over the strict horizon, flags every step, returns over the 200-step episode."""
     task = warp_env(name).task
     out = rollout(name, smooth_actions(len(SEEDS), task.act_dim, 200, 0.7), SEEDS)
+    steps, bound = STRICT[name]
     assert out["reset_obs"] < 2e-6
-    assert out["obs"][:20].max() < 5e-5, out["obs"][:20]
-    assert out["obs"].max() < 1e-3, out["obs"].max()
-    assert out["reward"].max() < 1e-4, out["reward"].max()
-    assert out["flags"] == 0  # success, terminated and truncated (at step 200) agree every step
-
-
-@pytest.mark.parametrize("name", ["hammer", "pen"])
-def test_warp_parity_short_horizon_and_returns(name: str) -> None:
-    """Pen, Hammer: MuJoCo Warp's cylinder multi-contact differs from MuJoCo C (see the module docs of
-    adroit_common), so trajectories agree over a short horizon only; returns of a fixed policy agree in
-    distribution."""
-    task = warp_env(name).task
-    actions = smooth_actions(len(SEEDS), task.act_dim, 200, 0.7)
-    out = rollout(name, actions, SEEDS)
-    assert out["obs"][:10].max() < 1e-3, out["obs"][:10]
-    assert out["flags"] <= 2 * len(SEEDS)  # success flips near the thresholds
+    assert out["obs"][:steps].max() < bound, out["obs"][:steps].max()
+    assert out["reward"][:steps].max() < 10 * bound, out["reward"][:steps].max()
+    if name in SHORT:
+        short, obs_bound, reward_bound = SHORT[name]
+        assert out["obs"][:short].max() < obs_bound and out["reward"][:short].max() < reward_bound
+    # success/terminated/truncated: exact on the strict horizon (truncation at 200 always)
+    assert out["flags"] <= (0 if steps == 200 else 2 * len(SEEDS)), out["flags"]
     gym_returns, warp_returns = out["returns"]
     scale = np.abs(gym_returns).mean() + 1.0
-    assert abs(gym_returns.mean() - warp_returns.mean()) < 0.1 * scale, out["returns"]
+    assert abs(gym_returns.mean() - warp_returns.mean()) < 0.05 * scale, out["returns"]

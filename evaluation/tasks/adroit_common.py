@@ -13,6 +13,12 @@ MuJoCo Warp specifics:
   evaluates both entries (two identical condim-1 contacts: twice the stiffness), MuJoCo Warp keys
   explicit pairs by geom pair and keeps one. :func:`build_warp_model` gives every repeated pair its
   own non-colliding copy of ``geom1`` so that MuJoCo Warp emits both contacts too.
+* MuJoCo C collides box-box with its primitive ``mjc_BoxBox``; MuJoCo Warp only does so with
+  ``mjDSBL_NATIVECCD`` set (else GJK/EPA multi-contact), so the Warp model sets that flag.
+* MuJoCo Warp poses world-welded geoms once in ``make_data``; :meth:`AdroitTask.initial_state`
+  re-poses them after the per-world ``body_pos``/``body_quat`` edits (Door frame, Pen target, Hammer board).
+* Remaining difference: MuJoCo Warp's cylinder multi-contact (cylinder-box/-capsule) differs from C's
+  at contact onset (contact count and normals), which limits Pen/Hammer/Door parity to pre-contact horizons.
 * Observations and rewards read ``site_xpos``/``xpos``/``xquat``/``sensordata`` right after the last
   substep, without another forward pass: the Gymnasium env reads them stale as well.
 """
