@@ -181,7 +181,7 @@ def train(
     timings: dict[str, float] = {}
     report: dict[str, Any] = {}
 
-    rows = diagnostics.select_states(sampler.size, config.diagnostics_states, seed=config.seed)
+    rows = diagnostics.select_states(sampler.num_states, config.diagnostics_states, seed=config.seed)
     rows_t = torch.as_tensor(rows, device=device)
     diag_obs, diag_actions = sampler.states[rows_t], sampler.actions[rows_t]
     diag_mc = sampler.mc_returns[rows_t].cpu().numpy()
