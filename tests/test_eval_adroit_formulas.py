@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from evaluation.tasks.adroit_common import build_warp_model, np_dot3, np_pairwise_sum
+from evaluation.tasks.adroit_common import build_warp_model, np_dot3
+from evaluation.tasks.base import numpy_sum
 from evaluation.tasks.adroit_door import AdroitHandDoor
 from evaluation.tasks.adroit_hammer import AdroitHandHammer
 from evaluation.tasks.adroit_pen import D4RL_PEN_EPISODE_STEPS, AdroitHandPen
@@ -82,7 +83,7 @@ def test_helpers_match_numpy() -> None:
     for n in (3, 7, 8, 30, 33, 36, 59):
         x = rng.normal(size=(200, n))
         ref = np.array([np.sum(row) for row in x])
-        np.testing.assert_array_equal(np_pairwise_sum(torch.from_numpy(x)).numpy(), ref)
+        np.testing.assert_array_equal(numpy_sum(torch.from_numpy(x)).numpy(), ref)
     a, b = rng.normal(size=(500, 3)), rng.normal(size=(500, 3))
     ref = np.array([np.dot(u, v) for u, v in zip(a, b)])
     np.testing.assert_array_equal(np_dot3(torch.from_numpy(a), torch.from_numpy(b)).numpy(), ref)

@@ -35,6 +35,7 @@ import torch
 
 from evaluation.tasks.base import ResetSample, Sim, Task, TaskState, Transition, WarpSizes
 
+
 __all__ = [
     "ADROIT_ASSET_DIR",
     "AdroitTask",
@@ -43,33 +44,27 @@ __all__ = [
     "build_warp_model",
     "np_dot3",
     "np_norm3",
-    "np_pairwise_sum",
     "quat2euler",
     "refresh_static_geoms",
     "static_geom_ids",
 ]
-
 
 def _gymnasium_robotics_dir() -> str:
     import gymnasium_robotics
 
     return os.path.dirname(os.path.realpath(gymnasium_robotics.__file__))
 
-
 ADROIT_ASSET_DIR = os.path.join(_gymnasium_robotics_dir(), "envs", "assets", "adroit_hand")
-
 
 def adroit_xml_path(xml_file: str) -> str:
     """Absolute path of an Adroit XML shipped with gymnasium-robotics (e.g. ``adroit_door.xml``)."""
     return os.path.join(ADROIT_ASSET_DIR, xml_file)
-
 
 def _name2id(model: mujoco.MjModel, obj: mujoco.mjtObj, name: str) -> int:
     idx = mujoco.mj_name2id(model, obj, name)
     if idx < 0:
         raise KeyError(f"{obj.name} '{name}' not in model")
     return int(idx)
-
 
 _GEOM_COPY_ATTRS = (
     "type", "size", "pos", "quat", "fromto", "friction", "margin", "gap", "solref", "solimp",
@@ -82,7 +77,6 @@ _MUST_MATCH = (
     "actuator_gear", "sensor_adr", "pair_dim", "pair_friction", "pair_solref",
     "pair_solreffriction", "pair_solimp", "pair_margin", "pair_gap",
 )  # fmt: skip
-
 
 def build_warp_model(xml_file: str, env_model: mujoco.MjModel) -> mujoco.MjModel:
     """The model for MuJoCo Warp: ``env_model`` plus one ghost geom per repeated contact pair.
@@ -130,7 +124,6 @@ def build_warp_model(xml_file: str, env_model: mujoco.MjModel) -> mujoco.MjModel
             if not np.array_equal(getattr(env_model, name)[g_env], getattr(model, name)[g_new]):
                 raise AssertionError(f"geom1 of contact pair {k} differs in {name}")
     return model
-
 
 class AdroitTask(Task):
     """Base of the Adroit tasks: action map, Warp model, reset, sparse/dense reward selection.
@@ -264,7 +257,6 @@ class AdroitTask(Task):
             reward = self.dense_reward(sim, state)
         return Transition(reward=reward, terminated=self.no_success(reward), success=success, state=state)
 
-
 def _mul_quat(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     aw, ax, ay, az = a.unbind(-1)
     bw, bx, by, bz = b.unbind(-1)
@@ -278,7 +270,6 @@ def _mul_quat(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         dim=-1,
     )
 
-
 def _quat_to_mat(q: torch.Tensor) -> torch.Tensor:
     q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
     w, x, y, z = q.unbind(-1)
@@ -289,13 +280,11 @@ def _quat_to_mat(q: torch.Tensor) -> torch.Tensor:
     ]
     return torch.stack([torch.stack(r, dim=-1) for r in rows], dim=-2)
 
-
 def static_geom_ids(mjm: mujoco.MjModel) -> np.ndarray:
     """Geoms MuJoCo Warp treats as static: on a world-welded, non-mocap body other than the world."""
     body = mjm.geom_bodyid
     static = (mjm.body_weldid[body] == 0) & (mjm.body_mocapid[mjm.body_rootid[body]] == -1) & (body > 0)
     return np.flatnonzero(static)
-
 
 def refresh_static_geoms(sim: Sim) -> None:
     """Recompute ``geom_xpos``/``geom_xmat`` of the static geoms of every world from ``xpos``/``xquat``.
@@ -319,44 +308,14 @@ def refresh_static_geoms(sim: Sim) -> None:
     sim.data("geom_xpos")[:, index] = geom_xpos.to(sim.data("geom_xpos").dtype)
     sim.data("geom_xmat")[:, index] = geom_xmat.to(sim.data("geom_xmat").dtype)
 
-
 def bonus(condition: torch.Tensor, value: float, like: torch.Tensor) -> torch.Tensor:
     """``value`` where ``condition`` else ``0`` (adding 0.0 leaves a float64 sum bit-unchanged)."""
     zero = torch.zeros_like(like)
     return torch.where(condition, zero + value, zero)
 
-
-def np_pairwise_sum(x: torch.Tensor) -> torch.Tensor:
-    """Sum over the last dim in the exact order of NumPy's float ``add.reduce`` (n <= 128).
-
-    NumPy sums contiguous float arrays pairwise: below 8 elements sequentially, otherwise with 8
-    interleaved accumulators combined as ``((r0+r1)+(r2+r3))+((r4+r5)+(r6+r7))`` followed by the
-    tail sequentially. Used where a reward calls ``np.sum`` so float64 results match bit for bit.
-    """
-    n = x.shape[-1]
-    if n > 128:
-        raise ValueError("np_pairwise_sum only emulates n <= 128")
-    if n < 8:
-        s = x[..., 0]
-        for i in range(1, n):
-            s = s + x[..., i]
-        return s
-    n8 = n - n % 8
-    r = x[..., :8]
-    for k in range(8, n8, 8):
-        r = r + x[..., k : k + 8]
-    s = ((r[..., 0] + r[..., 1]) + (r[..., 2] + r[..., 3])) + (
-        (r[..., 4] + r[..., 5]) + (r[..., 6] + r[..., 7])
-    )
-    for i in range(n8, n):
-        s = s + x[..., i]
-    return s
-
-
 def np_norm3(x: torch.Tensor) -> torch.Tensor:
     """Norm over the last dim; for 3-vectors bit-equal to ``np.linalg.norm`` (checked on x86 CPU)."""
     return torch.linalg.vector_norm(x, dim=-1)
-
 
 def np_dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``np.dot`` of 3-vectors in BLAS ``ddot`` order, ``fma(a2, b2, fma(a1, b1, a0*b0))``.
@@ -366,7 +325,6 @@ def np_dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     s = a[..., 0] * b[..., 0]
     s = torch.addcmul(s, a[..., 1], b[..., 1])
     return torch.addcmul(s, a[..., 2], b[..., 2])
-
 
 def quat2euler(quat: torch.Tensor) -> torch.Tensor:
     """``gymnasium_robotics.utils.rotations.quat2euler`` (``mat2euler(quat2mat(q))``), batched.

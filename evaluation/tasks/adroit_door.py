@@ -17,7 +17,8 @@ import mujoco
 import numpy as np
 import torch
 
-from evaluation.tasks.adroit_common import AdroitTask, bonus, np_norm3, np_pairwise_sum
+from evaluation.tasks.adroit_common import AdroitTask, bonus, np_norm3
+from evaluation.tasks.base import numpy_sum
 from evaluation.tasks.base import Sim, TaskState
 
 __all__ = ["AdroitHandDoor"]
@@ -67,7 +68,7 @@ class AdroitHandDoor(AdroitTask):
         palm = sim.site_xpos[:, self.grasp_site]
         reward = 0.1 * np_norm3(palm - handle)
         reward = reward + -0.1 * (goal_distance - 1.57) * (goal_distance - 1.57)
-        reward = reward + -1e-5 * np_pairwise_sum(sim.qvel**2)
+        reward = reward + -1e-5 * numpy_sum(sim.qvel**2)
         reward = reward + bonus(goal_distance > 0.2, 2.0, reward)
         reward = reward + bonus(goal_distance > 1.0, 8.0, reward)
         reward = reward + bonus(goal_distance > 1.35, 10.0, reward)
