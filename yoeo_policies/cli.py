@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from pathlib import Path
 from typing import Sequence
 
 from .config import YOEOConfig
+
+#: Modules that contribute sub-commands; each defines ``add_commands(subparsers) -> None``.
+_COMMAND_MODULES: tuple[str, ...] = ()
 
 
 def _load_dataset(spec: str, download: bool):
@@ -165,6 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_quickstart)
+
+    for module in _COMMAND_MODULES:
+        importlib.import_module(module).add_commands(sub)
     return parser
 
 
