@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 
@@ -58,6 +58,7 @@ def evaluate_many(
     vectorization: str = "async",
     graph: bool | None = None,
     warp_sizes: WarpSizes | None = None,
+    on_progress: Callable[[list[int]], None] | None = None,
 ) -> list[EvaluationResult]:
     """Evaluate several policies on the same episodes of one task.
 
@@ -82,6 +83,9 @@ def evaluate_many(
         vectorization: gymnasium backend: ``"async"`` (worker processes) or ``"sync"``.
         graph: warp backend: capture the physics substeps as a graph (default: where supported).
         warp_sizes: warp backend: contact/constraint buffer sizes (default: the task's).
+        on_progress: called after every env step with the number of finished episodes of each
+            policy (a list, in order); an exception it raises stops the evaluation and propagates
+            (the evaluation service reports job progress and cancels jobs this way).
 
     Returns:
         One :class:`EvaluationResult` per policy, in order.
@@ -118,6 +122,7 @@ def evaluate_many(
         records, timing, config = run_warp(
             task, adapters, episodes, seed, device=device, max_episode_steps=max_episode_steps,
             graph=graph, sizes=warp_sizes, references=horizon_refs, progress=progress,
+            on_progress=on_progress,
         )
         where = device
     else:
@@ -128,6 +133,7 @@ def evaluate_many(
         records, timing, config = run_gymnasium(
             task, adapters, episodes, seed, num_envs=num_envs, mode=vectorization,
             max_episode_steps=max_episode_steps, references=horizon_refs, progress=progress,
+            on_progress=on_progress,
         )
         where = f"cpu ({config['num_envs']} {'processes' if vectorization == 'async' else 'envs in-process'})"
 

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import time
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import gymnasium as gym
 import mujoco
@@ -61,8 +62,6 @@ def make_vector_env(
 ) -> gym.vector.VectorEnv:
     """A Gymnasium vector env of ``num_envs`` reference envs (``mode`` ``"async"``: one worker
     process each; ``"sync"``: in this process), with autoreset disabled (the caller resets)."""
-    import functools
-
     fns = [functools.partial(make_eval_env, task, max_episode_steps) for _ in range(num_envs)]
     if mode == "async":
         return gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.DISABLED)
@@ -81,11 +80,13 @@ def run_gymnasium(
     max_episode_steps: int | None = None,
     references: Sequence[ReferenceScore] = (),
     progress: bool = True,
+    on_progress: Callable[[list[int]], None] | None = None,
 ) -> tuple[list[list[EpisodeRecord]], dict[str, float], dict[str, object]]:
     """Evaluate each policy in turn on one vector env: (records per policy, timing, config).
 
     Episode ``i`` is reset with ``reset(seed=seed + i)`` on whichever sub-env takes it; sub-envs
-    pick up the next episode as soon as they finish one.
+    pick up the next episode as soon as they finish one. ``on_progress(done_per_policy)`` is
+    called after every vector step.
     """
     num_envs = min(episodes, num_envs or os.cpu_count() or 1)
     start = time.perf_counter()
@@ -95,7 +96,9 @@ def run_gymnasium(
     try:
         start = time.perf_counter()
         records = [
-            _run_policy(vec, task, policy, episodes, seed, horizons, progress) for policy in policies
+            _run_policy(vec, task, policy, episodes, seed, horizons, progress,
+                        on_progress and functools.partial(_report, on_progress, k, len(policies), episodes))
+            for k, policy in enumerate(policies)
         ]
         run_s = time.perf_counter() - start
     finally:
@@ -113,6 +116,7 @@ def _run_policy(
     seed: int,
     horizons: Sequence[ReferenceScore],
     progress: bool,
+    report: Callable[[int], None] | None = None,
 ) -> list[EpisodeRecord]:
     n_env = vec.num_envs
     slot = np.arange(n_env)  # episode each sub-env runs; -1 once the queue is empty
@@ -140,6 +144,8 @@ def _run_policy(
             records[int(slot[j])] = acc.record(j, int(slot[j]), seed + int(slot[j]),
                                                bool(terminated[j]), bool(truncated[j]))
             bar.update(1)
+        if report is not None:
+            report(len(records))
         if ended.any():
             seeds: list[int | None] = [None] * n_env
             for j in np.flatnonzero(ended):
@@ -152,6 +158,11 @@ def _run_policy(
             obs, _ = vec.reset(seed=seeds, options={"reset_mask": ended})
     bar.close()
     return [records[i] for i in range(episodes)]
+
+
+def _report(on_progress: Callable[[list[int]], None], k: int, n_policies: int, episodes: int, done: int) -> None:
+    """Policies before ``k`` are finished, ``k`` has ``done`` episodes, those after it none yet."""
+    on_progress([episodes] * k + [done] + [0] * (n_policies - k - 1))
 
 
 class _Accumulators:

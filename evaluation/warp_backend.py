@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -14,6 +14,9 @@ from evaluation.reference import ReferenceScore
 from evaluation.results import EpisodeRecord
 from evaluation.tasks.base import Task, WarpSizes
 from evaluation.warp_env import WarpBatchEnv, overflow_names
+
+
+_SYNC_EVERY = 8
 
 
 class WarpRollout:
@@ -49,14 +52,28 @@ class WarpRollout:
         """Model upload, kernel compile/load and graph capture time."""
         return self.env.init_seconds
 
+    def _bad_action_error(self, bad_step: torch.Tensor) -> Exception:
+        """The error for the first step at which a policy returned NaN/inf actions."""
+        steps = bad_step.cpu()
+        first = int(steps[steps >= 0].min())
+        worlds = torch.nonzero(steps == first).flatten().tolist()
+        k = worlds[0] // self.episodes
+        episodes = [w % self.episodes for w in worlds if w // self.episodes == k]
+        return nonfinite_action_error(self.policies[k].name, self.task, first, episodes)
+
     def reset(self, seed: int) -> None:
         """Reset every world; episode ``i`` of each policy starts from ``reset(seed=seed + i)``."""
         self.seed = int(seed)
         samples = [self.task.reset_model(np.random.default_rng(self.seed + i)) for i in range(self.episodes)]
         self.env.reset(samples=samples * len(self.policies))
 
-    def run(self, progress: bool = True) -> list[list[EpisodeRecord]]:
-        """Step until every episode is done; one list of records per policy."""
+    def run(
+        self, progress: bool = True, on_progress: Callable[[list[int]], None] | None = None
+    ) -> list[list[EpisodeRecord]]:
+        """Step until every episode is done; one list of records per policy.
+
+        ``on_progress(done_per_policy)`` is called every ``_SYNC_EVERY`` steps and once at the end.
+        """
         env, task, n = self.env, self.task, self.episodes
         dev, w = env.device, env.nworld
         done = torch.zeros(w, dtype=torch.bool, device=dev)
@@ -73,22 +90,30 @@ class WarpRollout:
 
         bar = tqdm(total=env.max_episode_steps, unit="step", desc=task.env_id, disable=not progress,
                    dynamic_ncols=True, leave=False)
-        step = 0
+        # The host reads device state only every _SYNC_EVERY steps (end of the batch, bad actions,
+        # progress), so that queuing step t+1 overlaps the GPU's work on step t. Worlds whose policy
+        # returned NaN/inf are not simulated with it: they are frozen and reported at the next sync.
+        bad_step = torch.full((w,), -1, dtype=torch.int64, device=dev)
+        step, n_active = 0, w
         while True:
             active = ~done
-            n_active = int(active.sum())
-            if n_active == 0:
-                break
+            if step % _SYNC_EVERY == 0:
+                counts = torch.cat([active.view(-1, n).sum(dim=1), (bad_step >= 0).sum().view(1)]).tolist()
+                if counts[-1]:
+                    raise self._bad_action_error(bad_step)
+                n_active = sum(counts[:-1])
+                if on_progress is not None:
+                    on_progress([n - int(a) for a in counts[:-1]])
+                if n_active == 0:
+                    break
             for k, policy in enumerate(self.policies):
                 chunk = policy.act_torch(obs[k * n:(k + 1) * n])
                 check_action_shape(chunk, n, task.act_dim, policy.name, task)
                 actions[k * n:(k + 1) * n] = chunk
             bad = active & ~torch.isfinite(actions).all(dim=1)
-            if bool(bad.any()):
-                world = int(torch.nonzero(bad)[0])
-                k = world // n
-                episodes = [int(i) % n for i in torch.nonzero(bad[k * n:(k + 1) * n]).flatten()]
-                raise nonfinite_action_error(self.policies[k].name, task, step, episodes)
+            bad_step = torch.where(bad & (bad_step < 0), step, bad_step)
+            active &= ~bad
+            done |= bad
 
             out = env.step(actions, active)
             reward = torch.where(out.nonfinite, 0.0, out.reward.to(torch.float64))
@@ -149,13 +174,14 @@ def run_warp(
     sizes: WarpSizes | None = None,
     references: Sequence[ReferenceScore] = (),
     progress: bool = True,
+    on_progress: Callable[[list[int]], None] | None = None,
 ) -> tuple[list[list[EpisodeRecord]], dict[str, float], dict[str, object]]:
     """Evaluate the policies on one Warp batch: (records per policy, timing, config)."""
     rollout = WarpRollout(task, policies, episodes, device=device, max_episode_steps=max_episode_steps,
                           graph=graph, sizes=sizes, references=references)
     start = time.perf_counter()
     rollout.reset(seed)
-    records = rollout.run(progress=progress)
+    records = rollout.run(progress=progress, on_progress=on_progress)
     run_s = time.perf_counter() - start
     timing = {"init_s": rollout.init_seconds, "run_s": run_s, "total_s": rollout.init_seconds + run_s}
     env = rollout.env

@@ -89,8 +89,10 @@ class WarpBatchEnv:
         nworld: number of worlds.
         device: Warp device (``"cuda:0"``, ``"cpu"``); ``None`` picks CUDA when available.
         graph: capture the physics in a graph (``None``: wherever capture works).
-        deterministic: on CUDA, ask MuJoCo Warp for run-to-run deterministic contacts, constraint
-            rows and atomics (``DeterminismType.ALL``); the CPU device is deterministic anyway.
+        deterministic: on CUDA, ask MuJoCo Warp for deterministic contact order, constraint rows and
+            atomics (``DeterminismType.ALL``). Off by default: it made the physics 3.4x slower on an
+            H200 (HalfCheetah 4.70 vs 1.37 ms, Hopper 16.9 vs 4.95 ms per env step at 100 worlds),
+            and float32 run-to-run differences remain either way. The CPU device is deterministic.
         sizes: contact/constraint buffer sizes; defaults to ``task.warp_sizes``.
         max_episode_steps: truncation limit; defaults to the task's (Gymnasium's ``TimeLimit``).
     """
@@ -101,7 +103,7 @@ class WarpBatchEnv:
         nworld: int,
         device: str | None = None,
         graph: bool | None = None,
-        deterministic: bool = True,
+        deterministic: bool = False,
         sizes: WarpSizes | None = None,
         max_episode_steps: int | None = None,
     ) -> None:
@@ -158,15 +160,27 @@ class WarpBatchEnv:
 
     @contextlib.contextmanager
     def _scope(self) -> Iterator[None]:
-        """Run torch and Warp work on the same device and stream (so no extra syncs are needed)."""
+        """Run torch and Warp work on this env's stream, ordered after and before the caller's.
+
+        On CUDA the env has its own stream (graph capture cannot use the legacy default stream): on
+        entry it waits for the caller's queued work (the policy's actions), and on exit the caller's
+        stream waits for the env's, so tensors handed back are ready wherever the caller uses them.
+        """
         import warp as wp
 
         with contextlib.ExitStack() as stack:
             stack.enter_context(wp.ScopedDevice(self.wp_device))
-            if self._torch_stream is not None:
-                stack.enter_context(torch.cuda.stream(self._torch_stream))
-                stack.enter_context(wp.ScopedStream(self._wp_stream))
-            yield
+            if self._torch_stream is None:
+                yield
+                return
+            caller = torch.cuda.current_stream(self.device)
+            self._torch_stream.wait_stream(caller)
+            stack.enter_context(torch.cuda.stream(self._torch_stream))
+            stack.enter_context(wp.ScopedStream(self._wp_stream))
+            try:
+                yield
+            finally:
+                caller.wait_stream(self._torch_stream)
 
     def synchronize(self) -> None:
         """Wait for all queued work of this env (for timing)."""

@@ -5,9 +5,13 @@ Public surface::
     from yoeo_policies import YOEOConfig, train
     from yoeo_policies.data import load_minari, load_d4rl_hdf5, from_arrays, NStepSampler
     from yoeo_policies.policies import ActorPolicy, NonParametricPolicy, Critic
+    from yoeo_policies import load_policy          # directory, registry id org/name[@rev], or the Hub
+    from yoeo_policies.registry import Registry    # publish checkpoints with their scores
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 __version__ = "0.1.0"
 
@@ -22,5 +26,15 @@ __all__ = [
     "ValueConfig",
     "YOEOConfig",
     "__version__",
+    "load_policy",
     "train",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    # load_policy lives in the registry subpackage, imported on first use only
+    if name == "load_policy":
+        from .registry import load_policy
+
+        return load_policy
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -56,6 +56,10 @@ class YOEOLearner(nn.Module):
         self.q = ActionValueEnsemble(obs_dim, act_dim, qc.ensemble_size, qc.hidden)
         self.actor = DeterministicActor(obs_dim, act_dim, ac.hidden)
         self._optimizers: dict[str, torch.optim.Optimizer] = {}
+        # Y levels of the stage-2 step (target median, tau_1, tau_2), kept on the module's device so that a
+        # captured step makes no host-to-device copy.
+        levels = torch.tensor([qc.target_quantile, qc.actor_quantile, qc.uniform_quantile])
+        self.register_buffer("stage2_levels", levels, persistent=False)
 
     # ------------------------------------------------------------------ optimisers
     def make_optimizers(self, capturable: bool = False) -> None:
@@ -131,7 +135,7 @@ class YOEOLearner(nn.Module):
         samples = qc.num_action_samples
         regularize = qc.regularizer_weight > 0 and (qc.use_actor_regularizer or qc.use_uniform_regularizer)
         with torch.no_grad():
-            levels = torch.tensor([qc.target_quantile, qc.actor_quantile, qc.uniform_quantile], device=obs.device)
+            levels = self.stage2_levels
             both = torch.cat([batch.next_observations, obs], dim=1)
             y = self._y_levels(both, levels)  # (E, 2B, 3)
             targets = batch.returns + batch.discounts * y[:, :size, 0]

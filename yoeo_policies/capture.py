@@ -14,8 +14,9 @@ class CapturedStep:
 
     With ``capture=True`` (CUDA only) the step runs ``warmup`` times eagerly on a side stream, is then recorded
     into a CUDA graph, and every call replays the graph; the returned tensors are static buffers overwritten by
-    each replay. The optimisers inside must have been built with ``capturable=True``. The warm-up and the
-    captured run are real updates and count as steps: ``warmup + 1`` steps have run when construction returns.
+    each replay. The optimisers inside must have been built with ``capturable=True``. The warm-up runs are real
+    updates and count as steps; recording the graph runs nothing, so ``warmup`` steps have run when
+    construction returns (``steps_done``).
     """
 
     def __init__(self, step_fn: StepFn, capture: bool, warmup: int = 3) -> None:
@@ -33,7 +34,7 @@ class CapturedStep:
             self.graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self.graph):
                 self.outputs = step_fn()
-            self.steps_done = warmup + 1
+            self.steps_done = warmup
 
     def __call__(self) -> dict[str, torch.Tensor]:
         if self.graph is None:

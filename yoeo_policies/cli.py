@@ -12,7 +12,8 @@ from typing import Sequence
 from .config import YOEOConfig
 
 #: Modules that contribute sub-commands; each defines ``add_commands(subparsers) -> None``.
-_COMMAND_MODULES: tuple[str, ...] = ()
+_COMMAND_MODULES: tuple[str, ...] = ("yoeo_policies.cli_registry", "yoeo_policies.cli_service", "yoeo_policies.cli_datasets",
+                                      "yoeo_policies.cli_online")
 
 
 def _load_dataset(spec: str, download: bool):

@@ -213,7 +213,6 @@ class FrankaKitchen(Task):
         reward = step_completions.sum(dim=1).to(sim.qpos.dtype)
         remaining = state["remaining"] & ~step_completions
         completed = state["completed"] | step_completions
-        n_goal = int(c["active"].sum())
-        done = completed.sum(dim=1) == n_goal
+        done = completed.sum(dim=1) == c["active"].sum()
         new_state = {"obs_noise": state["obs_noise"], "remaining": remaining, "completed": completed}
         return Transition(reward=reward, terminated=done, success=done, state=new_state)

@@ -1,0 +1,424 @@
+"""Run a recipe, store its data as a local Minari dataset, record the result in the manifest.
+
+``generate_dataset`` is what ``yoeo datasets generate`` calls; ``load_generated`` loads a generated
+dataset and checks it against the recorded checksum; ``dataset_rows`` is the ``yoeo datasets list`` table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import os
+import platform
+import time
+import warnings
+from dataclasses import dataclass
+from importlib import metadata as _metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..data.adapters import IdentityAdapter
+from ..data.episodes import EpisodeDataset
+from ..data.sources import DatasetUnavailableError, delete_minari_dataset, load_minari, write_minari_dataset
+from .manifest import DATASETS_DIR_ENV, DatasetManifest, GenerationRecord, find_manifest, iter_manifests, save_manifest
+from .recipes import RecipeNotAvailableError, get_recipe
+
+__all__ = [
+    "ChecksumMismatchError",
+    "GenerationResult",
+    "WORK_DIR_ENV",
+    "dataset_rows",
+    "dataset_statistics",
+    "generate_dataset",
+    "load_generated",
+    "local_minari_path",
+    "machine_info",
+    "package_versions",
+]
+
+WORK_DIR_ENV = "YOEO_GENERATION_WORK_DIR"
+"""Root of the recipes' work directories (default ``~/.cache/yoeo-policies/generation``)."""
+
+# Key of the Minari metadata entry (inside the ``yoeo_metadata`` dict that write_minari_dataset stores)
+# holding the generation record and the manifest the data were made from.
+_META_GENERATION = "generation"
+_META_MANIFEST = "manifest"
+_META_RECIPE = "recipe_metadata"
+
+_VERSIONED_PACKAGES = (
+    "yoeo-policies", "numpy", "torch", "mujoco", "gymnasium", "gymnasium-robotics", "minari", "h5py",
+)  # fmt: skip
+
+
+class ChecksumMismatchError(ValueError):
+    """Local data differ from the checksum recorded when they were generated."""
+
+
+@dataclass
+class GenerationResult:
+    """What :func:`generate_dataset` returns.
+
+    Attributes:
+        manifest: the manifest, with ``generated`` filled in for a full-size run.
+        record: the generation record (also stored in the Minari metadata).
+        dataset: the data as written (``load_minari(record.minari_id)`` gives the same episodes).
+        manifest_written: where the updated manifest was written (``None`` for runs of another size, tiny
+            runs and manifests without a file).
+    """
+
+    manifest: DatasetManifest
+    record: GenerationRecord
+    dataset: EpisodeDataset
+    manifest_written: Path | None
+
+
+# --------------------------------------------------------------------------------------------------- provenance
+
+
+def package_versions() -> dict[str, str]:
+    """Installed versions of the packages generated data depend on (``"not installed"`` when absent)."""
+    versions = {"python": platform.python_version()}
+    for name in _VERSIONED_PACKAGES:
+        try:
+            versions[name] = _metadata.version(name)
+        except _metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info(device: str = "cpu") -> dict[str, Any]:
+    """Platform, processor and logical core count; the GPU name when ``device`` is a CUDA device."""
+    info: dict[str, Any] = {
+        "platform": platform.platform(),
+        "cpu": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+    }
+    if device.startswith("cuda"):
+        import torch
+
+        if torch.cuda.is_available():
+            info["gpu"] = torch.cuda.get_device_name(torch.device(device))
+    return info
+
+
+# --------------------------------------------------------------------------------------------------- statistics
+
+
+def dataset_statistics(dataset: EpisodeDataset, manifest: DatasetManifest) -> dict[str, Any]:
+    """Episode counts by ending, return statistics and the normalised score of the data.
+
+    Returns and the score are over the finished (terminated or truncated) episodes, or over all episodes
+    when none finished: an episode cut by the dataset size has a partial return.
+    """
+    terminated = sum(ep.terminal for ep in dataset)
+    truncated = sum(bool(ep.truncations[-1]) and not ep.terminal for ep in dataset)
+    finished = [ep for ep in dataset if ep.terminal or bool(ep.truncations[-1])] or list(dataset)
+    returns = np.array([float(ep.rewards.sum()) for ep in finished])
+    reference = manifest.reference_score()
+    score = None
+    if reference is not None:
+        steps = reference.episode_steps
+        scored = [float(ep.rewards[:steps].sum()) if steps else float(ep.rewards.sum()) for ep in finished]
+        score = float(reference.normalise(float(np.mean(scored))))
+    return {
+        "episodes": len(dataset),
+        "transitions": dataset.num_transitions,
+        "terminated_episodes": int(terminated),
+        "truncated_episodes": int(truncated),
+        "unfinished_episodes": len(dataset) - int(terminated) - int(truncated),
+        "mean_return": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "normalised_score": score,
+    }
+
+
+# --------------------------------------------------------------------------------------------------- Minari
+
+
+def local_minari_path(minari_id: str) -> Path:
+    """Directory of a local Minari dataset under the Minari root (``MINARI_DATASETS_PATH``)."""
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    return Path(get_dataset_path(minari_id))
+
+
+def _is_local(minari_id: str) -> bool:
+    return (local_minari_path(minari_id) / "data" / "metadata.json").is_file()
+
+
+def _default_work_dir(manifest: DatasetManifest) -> Path:
+    root = os.environ.get(WORK_DIR_ENV)
+    base = Path(root).expanduser() if root else Path.home() / ".cache" / "yoeo-policies" / "generation"
+    return base / manifest.family / manifest.name
+
+
+# --------------------------------------------------------------------------------------------------- generate
+
+
+def generate_dataset(
+    dataset: str | DatasetManifest,
+    *,
+    size: int | None = None,
+    seed: int | None = None,
+    device: str = "cpu",
+    overwrite: bool = False,
+    progress: bool = True,
+    work_dir: str | os.PathLike[str] | None = None,
+    manifests: str | os.PathLike[str] | None = None,
+) -> GenerationResult:
+    """Generate a dataset from its manifest and store it as a local Minari dataset.
+
+    The full-size run (``size`` left out or equal to the target) is written under the dataset's own id and
+    its record goes into the manifest file (atomically; when its directory is not writable, a warning and
+    the record stays with the data only). A run of another size is written under
+    :meth:`DatasetManifest.variant_id` and leaves the manifest file alone; a tiny manifest
+    (``...-tiny-vN``) has no file. Every run's record is also stored in the Minari metadata.
+
+    Args:
+        dataset: a dataset id (looked up with :func:`find_manifest`) or a manifest.
+        size: transitions to generate (default ``manifest.target_transitions``).
+        seed: the run's seed (default ``manifest.seed``).
+        device: torch device the recipe may use.
+        overwrite: replace local data with the same id.
+        progress: show progress bars.
+        work_dir: directory for the recipe's intermediate files (default
+            ``$YOEO_GENERATION_WORK_DIR/<family>/<name>`` or ``~/.cache/yoeo-policies/generation/...``).
+        manifests: manifest directory for the id lookup (default :func:`manifests_dir`).
+
+    Raises:
+        UnknownDatasetError: no manifest has this id.
+        RecipeNotAvailableError: the manifest is marked unavailable or its recipe cannot be imported.
+        FileExistsError: the Minari id exists locally and ``overwrite`` is False (checked before any work).
+        ValueError: the recipe returned data that break its contract (type, size, env id).
+    """
+    manifest = dataset if isinstance(dataset, DatasetManifest) else find_manifest(dataset, manifests)
+    if not manifest.available:
+        raise RecipeNotAvailableError(f"{manifest.dataset_id}: {manifest.unavailable_reason}")
+    size = int(manifest.target_transitions if size is None else size)  # type: ignore[arg-type]
+    if size < 1:
+        raise ValueError(f"size must be >= 1, got {size}")
+    seed = int(manifest.seed if seed is None else seed)
+    full_size = size == manifest.target_transitions
+    minari_id = manifest.variant_id(size)
+    if _is_local(minari_id) and not overwrite:
+        raise FileExistsError(
+            f"Minari dataset {minari_id!r} already exists at {local_minari_path(minari_id)}; pass overwrite=True "
+            "(--overwrite) to replace it"
+        )
+    recipe = get_recipe(manifest.recipe)
+    work = Path(work_dir) if work_dir is not None else _default_work_dir(manifest)
+    work.mkdir(parents=True, exist_ok=True)
+
+    start = time.perf_counter()
+    data = recipe(manifest, size=size, seed=seed, device=device, progress=progress, work_dir=work)
+    generation_s = time.perf_counter() - start
+    _check_contract(manifest, data, size)
+
+    stats = dataset_statistics(data, manifest)
+    record_fields = dict(
+        minari_id=minari_id,
+        transitions_requested=size,
+        seed=seed,
+        **stats,
+        sha256=data.sha256(),
+        generation_time_s=round(generation_s, 3),
+        write_time_s=0.0,
+        generated_at="",
+        device=device,
+        machine=machine_info(device),
+        versions=package_versions(),
+        recipe_stats=_json_ready(data.metadata),
+    )
+    start = time.perf_counter()
+    reference = manifest.reference_score()
+    out = EpisodeDataset(
+        data.episodes,
+        env_id=manifest.env_id,
+        dataset_id=minari_id,
+        adapter=IdentityAdapter(data.obs_dim).to_json(),
+        ref_min_score=None if reference is None else reference.min_return,
+        ref_max_score=None if reference is None else reference.max_return,
+        metadata={},
+    )
+    write_minari_dataset(
+        out,
+        minari_id,
+        env_id=manifest.env_id,
+        overwrite=overwrite,
+        algorithm_name=manifest.behaviour_policy.description,
+        description=f"{manifest.description} Generated by yoeo-policies (recipe {manifest.recipe}, seed {seed}).",
+    )
+    try:
+        reloaded = load_minari(minari_id)
+        if reloaded.sha256() != record_fields["sha256"]:
+            raise ChecksumMismatchError(
+                f"{minari_id}: the data read back from Minari differ from the generated data "
+                f"({reloaded.sha256()} != {record_fields['sha256']})"
+            )
+        record_fields["write_time_s"] = round(time.perf_counter() - start, 3)
+        record_fields["generated_at"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        record = GenerationRecord(**record_fields)
+        manifest_json = {k: v for k, v in manifest.to_dict().items() if k != "generated"}
+        _update_minari_metadata(minari_id, {
+            _META_GENERATION: record.to_dict(), _META_MANIFEST: manifest_json,
+        })
+    except BaseException:
+        delete_minari_dataset(minari_id)
+        raise
+
+    written: Path | None = None
+    updated = manifest
+    if full_size and manifest.path is not None:
+        updated = dataclasses.replace(manifest, generated=record)
+        if os.access(manifest.path.parent, os.W_OK):
+            written = save_manifest(updated, manifest.path)
+        else:
+            warnings.warn(f"{manifest.path.parent} is not writable: the generation record of {minari_id} is stored "
+                          f"with the data only (set {DATASETS_DIR_ENV} to a writable copy of the manifests)",
+                          stacklevel=2)
+    out.metadata = {_META_GENERATION: record.to_dict(), _META_MANIFEST: manifest_json}
+    return GenerationResult(manifest=updated, record=record, dataset=out, manifest_written=written)
+
+
+def _check_contract(manifest: DatasetManifest, data: EpisodeDataset, size: int) -> None:
+    if not isinstance(data, EpisodeDataset):
+        raise ValueError(f"recipe {manifest.recipe!r} returned {type(data).__name__}, not an EpisodeDataset")
+    exact = data.num_transitions == size if manifest.exact_size else 1 <= data.num_transitions <= size
+    if not exact:
+        raise ValueError(
+            f"recipe {manifest.recipe!r} returned {data.num_transitions} transitions for {manifest.dataset_id}, "
+            f"asked for {'exactly' if manifest.exact_size else 'at most'} {size}"
+        )
+    if data.env_id not in (None, manifest.env_id):
+        raise ValueError(
+            f"recipe {manifest.recipe!r} returned data of {data.env_id}, the manifest says {manifest.env_id}"
+        )
+
+
+def _update_minari_metadata(minari_id: str, entries: dict[str, Any]) -> None:
+    import minari
+
+    mds = minari.load_dataset(minari_id)
+    extra = dict(mds.storage.metadata.get("yoeo_metadata") or {})
+    extra.update(entries)
+    mds.storage.update_metadata({"yoeo_metadata": extra})
+
+
+def _json_ready(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+# --------------------------------------------------------------------------------------------------- load
+
+
+def _stored_record(minari_id: str) -> dict[str, Any] | None:
+    import minari
+
+    meta = minari.load_dataset(minari_id).storage.metadata
+    return (meta.get("yoeo_metadata") or {}).get(_META_GENERATION)
+
+
+def load_generated(
+    dataset_id: str,
+    *,
+    verify: bool = True,
+    manifests: str | os.PathLike[str] | None = None,
+) -> EpisodeDataset:
+    """Load a generated dataset and check its content against the recorded sha256.
+
+    ``dataset_id`` is a manifest id (full size, checked against the manifest's record when it has one),
+    a ``-tiny`` id, or a size variant id (both checked against the record stored with the data).
+
+    Raises:
+        DatasetUnavailableError: the data are not stored locally (the message says how to generate them).
+        ChecksumMismatchError: the content differs from the record.
+    """
+    if not _is_local(dataset_id):
+        raise DatasetUnavailableError(
+            f"generated dataset {dataset_id!r} is not stored under this Minari root "
+            f"({local_minari_path(dataset_id).parent}); make it with `yoeo datasets generate {dataset_id}`"
+        )
+    data = load_minari(dataset_id)
+    if not verify:
+        return data
+    expected: str | None = None
+    source = "the record stored with the data"
+    try:
+        manifest = find_manifest(dataset_id, manifests)
+    except (ValueError, FileNotFoundError):
+        manifest = None
+    if manifest is not None and manifest.generated is not None and manifest.generated.minari_id == dataset_id:
+        expected, source = manifest.generated.sha256, f"the manifest {manifest.path}"
+    else:
+        stored = _stored_record(dataset_id)
+        expected = None if stored is None else stored.get("sha256")
+    if expected is None:
+        raise ChecksumMismatchError(f"{dataset_id}: no checksum recorded (neither in a manifest nor with the data)")
+    actual = data.sha256()
+    if actual != expected:
+        raise ChecksumMismatchError(
+            f"{dataset_id}: local data have sha256 {actual}, {source} records {expected}. The data were changed, "
+            "or generated elsewhere with other package versions; regenerate with "
+            f"`yoeo datasets generate {dataset_id} --overwrite`, or load with verify=False"
+        )
+    return data
+
+
+# --------------------------------------------------------------------------------------------------- list
+
+
+def dataset_rows(manifests: str | os.PathLike[str] | None = None) -> list[dict[str, Any]]:
+    """One row per manifest: id, env, recipe, status, episodes, transitions, data score.
+
+    ``generated`` is ``"local"`` when the data are under this Minari root, ``"recorded"`` when the manifest
+    has a record but the data are not here, ``"no"`` before generation and ``"not available"`` for recipes
+    that cannot run here (``note`` says why).
+    """
+    rows = []
+    for manifest in iter_manifests(manifests):
+        record = manifest.generated
+        if not manifest.available:
+            status = "not available"
+        elif _is_local(manifest.dataset_id):
+            status = "local"
+            if record is None:
+                stored = _stored_record(manifest.dataset_id)
+                record = None if stored is None else GenerationRecord.from_dict(stored)
+        else:
+            status = "recorded" if record is not None else "no"
+        rows.append({
+            "id": manifest.dataset_id,
+            "env": manifest.env_id,
+            "recipe": manifest.recipe,
+            "generated": status,
+            "episodes": None if record is None else record.episodes,
+            "transitions": None if record is None else record.transitions,
+            "target": manifest.target_transitions,
+            "score": None if record is None else record.normalised_score,
+            "note": manifest.unavailable_reason if not manifest.available else "",
+        })
+    return rows

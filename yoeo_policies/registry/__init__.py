@@ -1,0 +1,60 @@
+"""The policy registry: publish checkpoints with their scores, resolve ``org/name[@revision]`` ids, load policies.
+
+Public surface::
+
+    from yoeo_policies.registry import (Registry, RegistryEntry, load_policy, parse_policy_id, push_to_hub,
+                                        default_registry_dir, shipped_registry_dir)
+
+Modules: :mod:`.ids` (id parsing), :mod:`.store` (the on-disk registry), :mod:`.model_card` (``eval_results.json``
+and ``README.md``), :mod:`.hub` (Hugging Face Hub), :mod:`.loader` (``load_policy``).
+"""
+
+from __future__ import annotations
+
+from .errors import (
+    HubUnavailableError,
+    InvalidEvalResultsError,
+    InvalidPolicyIdError,
+    PolicyNotFoundError,
+    ReadOnlyRegistryError,
+    RegistryError,
+    RegistryIntegrityError,
+    RevisionExistsError,
+)
+from .hub import download_snapshot, hub_allowed, push_to_hub
+from .ids import LATEST, PolicyId, parse_policy_id
+from .loader import PolicyLocation, load_policy, locate_policy
+from .store import (
+    POLICY_KINDS,
+    Registry,
+    RegistryEntry,
+    default_registry_dir,
+    shipped_registry_dir,
+    verify_entry_dir,
+)
+
+__all__ = [
+    "HubUnavailableError",
+    "InvalidEvalResultsError",
+    "InvalidPolicyIdError",
+    "LATEST",
+    "POLICY_KINDS",
+    "PolicyId",
+    "PolicyLocation",
+    "PolicyNotFoundError",
+    "ReadOnlyRegistryError",
+    "Registry",
+    "RegistryEntry",
+    "RegistryError",
+    "RegistryIntegrityError",
+    "RevisionExistsError",
+    "default_registry_dir",
+    "download_snapshot",
+    "hub_allowed",
+    "load_policy",
+    "locate_policy",
+    "parse_policy_id",
+    "push_to_hub",
+    "shipped_registry_dir",
+    "verify_entry_dir",
+]
