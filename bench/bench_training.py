@@ -137,6 +137,10 @@ def timed(fn, steps, device):
     return (time.perf_counter() - start) / steps * 1e3
 
 
+# variant name -> (compile the losses, replay the step from a CUDA graph)
+VARIANTS = {"eager": (False, False), "graph": (False, True), "compile": (True, False), "compile+graph": (True, True)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -145,6 +149,8 @@ def main() -> None:
     parser.add_argument("--act-dim", type=int, default=3)
     parser.add_argument("--transitions", type=int, default=200_000)
     parser.add_argument("--skip-naive", action="store_true")
+    parser.add_argument("--variants", nargs="+", default=None, choices=sorted(VARIANTS),
+                        help="our step variants (default: eager, graph, compile+graph on CUDA; eager on the CPU)")
     parser.add_argument("--json", default=None, help="also write the rows to this JSON file")
     args = parser.parse_args()
     device = torch.device(args.device)
@@ -155,17 +161,22 @@ def main() -> None:
 
     def add(impl, stage, ms):
         rows.append({"implementation": impl, "stage": stage, "ms_per_step": ms, "hours_per_1M": ms * 1e3 / 3600})
+        print(f"  {impl}, {stage}: {ms:.3f} ms/step", flush=True)
 
     if not args.skip_naive:
         naive = Naive(args.obs_dim, args.act_dim, device)
         add("straightforward (module per member, loop)", "stage 1", timed(lambda: naive.stage1(sampler.sample(100, 5)), steps, device))
         add("straightforward (module per member, loop)", "stage 2", timed(lambda: naive.stage2(sampler.sample(100, 5)), steps, device))
 
-    captures = [False, True] if device.type == "cuda" else [False]
-    for capture in captures:
+    variants = args.variants or (["eager", "graph", "compile+graph"] if device.type == "cuda" else ["eager"])
+    for variant in variants:
+        compiled, capture = VARIANTS[variant]
         learner = YOEOLearner(args.obs_dim, args.act_dim, YOEOConfig()).to(device)
         learner.make_optimizers(capturable=capture)
-        name = "yoeo-policies batched" + (" + CUDA graph" if capture else " (eager)")
+        if compiled:
+            learner.compile_losses()
+        name = "yoeo-policies batched" + (" + compiled losses" if compiled else "") + (
+            " + CUDA graph" if capture else " (eager)")
         s1 = CapturedStep(lambda: learner.value_step(sampler.sample(100, 5)), capture=capture)
         add(name, "stage 1", timed(s1, steps, device))
         s2 = CapturedStep(lambda: learner.action_value_step(sampler.sample(100, 5)), capture=capture)

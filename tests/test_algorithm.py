@@ -159,3 +159,26 @@ def test_config_rejects_unknown_and_inconsistent_fields():
     assert YOEOConfig.for_dataset("hopper-medium-v2").action_value.regularizer_weight == 0.1
     config = YOEOConfig()
     assert YOEOConfig.from_dict(config.to_dict()) == config
+
+
+@pytest.mark.slow
+def test_compiled_losses_give_the_eager_updates():
+    """``compile_losses`` fuses kernels but must not change a single update (same draws, same numbers)."""
+    from yoeo_policies.data import contextual_bandit_dataset
+
+    sampler = NStepSampler(contextual_bandit_dataset(500), n=1)
+    config = YOEOConfig(n_step=1)
+    runs = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        learner = YOEOLearner(2, 1, config)
+        learner.make_optimizers()
+        if compiled:
+            learner.compile_losses()
+        torch.manual_seed(1)
+        values = [float(learner.value_step(sampler.sample(64, 5))["value/loss"]) for _ in range(3)]
+        values += [float(learner.action_value_step(sampler.sample(64, 5))["q/loss"]) for _ in range(3)]
+        runs.append((values, learner.actor.net.layers[0].weight.detach().clone()))
+    np.testing.assert_allclose(runs[1][0], runs[0][0], rtol=1e-5)
+    torch.testing.assert_close(runs[1][1], runs[0][1], rtol=1e-5, atol=1e-6)
+    assert runs[0][1].abs().sum() > 0

@@ -97,3 +97,25 @@ def test_binding_rules(monkeypatch) -> None:
     assert bind_token("0.0.0.0", None) == "from-env"
     with pytest.raises(ValueError, match="blank"):
         bind_token("127.0.0.1", "   ")
+
+
+def test_results_of_a_shipped_policy_are_published_to_the_user_registry(tmp_path: Path, monkeypatch) -> None:
+    """``publish=true`` on a policy from the read-only shipped registry adds a revision to the user registry
+    (with the shipped checkpoint) and leaves the shipped one untouched."""
+    from yoeo_policies.registry import Registry, loader as registry_loader
+    from evaluation.service.worker import registry_publisher
+
+    shipped_dir, user_dir = tmp_path / "shipped", tmp_path / "user"
+    Registry(shipped_dir).publish(make_checkpoint(tmp_path / "ckpt", "Hopper-v5", 0), "yoeo/ship")
+    monkeypatch.setattr(registry_loader, "shipped_registry_dir", lambda: shipped_dir)
+    monkeypatch.setenv("YOEO_REGISTRY_DIR", str(user_dir))
+    store = JobStore(tmp_path / "jobs.sqlite3")
+    job_id = store.submit(JobSpec("yoeo/ship@r1", "hopper", episodes=2, backend="gymnasium", publish=True)).id
+    (record,) = run_all(store, [job_id], publisher=registry_publisher(user_dir))
+    assert record.state is JobState.DONE, record.error
+    wait_until(lambda: (store.get(job_id).publish_status or "").startswith("published"), 30, 0.05, "publication")
+    (entry,) = Registry(user_dir).entries()
+    assert entry.derived_from == "yoeo/ship@r1" and entry.episodes == 2
+    published = [episode["return"] for episode in entry.read_eval_results()["episodes"]]
+    assert published == [episode["return"] for episode in record.result["episodes"]] and len(published) == 2
+    assert [e.revision for e in Registry(shipped_dir).entries()] == ["r1"]

@@ -61,6 +61,19 @@ class YOEOLearner(nn.Module):
         levels = torch.tensor([qc.target_quantile, qc.actor_quantile, qc.uniform_quantile])
         self.register_buffer("stage2_levels", levels, persistent=False)
 
+    def compile_losses(self) -> None:
+        """Fuse the three loss computations (forward and backward) with ``torch.compile``.
+
+        Only the losses are compiled; backward, the fused optimisers and the EMA stay as they are, so the step
+        can still be captured in a CUDA graph. Random draws use the eager generator (Inductor's
+        ``fallback_random``), which keeps them capture-safe and seeded like the eager step.
+        """
+        options = {"fallback_random": True}
+        self.value_loss = torch.compile(self.value_loss, dynamic=False, options=options)  # type: ignore[method-assign]
+        self.action_value_loss = torch.compile(  # type: ignore[method-assign]
+            self.action_value_loss, dynamic=False, options=options)
+        self.actor_loss = torch.compile(self.actor_loss, dynamic=False, options=options)  # type: ignore[method-assign]
+
     # ------------------------------------------------------------------ optimisers
     def make_optimizers(self, capturable: bool = False) -> None:
         """(Re)create the three optimisers on the module's current device."""

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from .checkpoint import CheckpointError
 from .config import YOEOConfig
 
 #: Modules that contribute sub-commands; each defines ``add_commands(subparsers) -> None``.
@@ -81,20 +82,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_any_policy(path: str, kind: str):
-    from .policies import ActorPolicy, NonParametricPolicy
-
-    directory = Path(path)
-    if (directory / "checkpoint").is_dir():
-        directory = directory / "checkpoint"
-    cls = NonParametricPolicy if kind == "nonparametric" else ActorPolicy
-    return cls.from_pretrained(directory)
-
-
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import evaluation
 
-    policy = _load_any_policy(args.policy, args.policy_kind)
+    from .registry import load_policy
+
+    policy = load_policy(args.policy, kind=args.policy_kind)
     task = args.task or policy.env_id
     result = evaluation.evaluate(policy, task, episodes=args.episodes, backend=args.backend, seed=args.seed,
                                  output=args.out)
@@ -152,12 +145,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="evaluate a checkpoint for N episodes")
-    p.add_argument("policy", help="training output or checkpoint directory")
+    p.add_argument("policy", help="training output or checkpoint directory, or a registry id (org/name[@rev])")
     p.add_argument("--task", default=None, help="Gymnasium task id (default: the policy's env)")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--backend", default="auto", choices=["auto", "warp", "gymnasium"])
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--policy-kind", default="actor", choices=["actor", "nonparametric"])
+    p.add_argument("--policy-kind", default="auto", choices=["auto", "actor", "nonparametric"],
+                   help="auto: the kind the registry entry records, else the actor")
     p.add_argument("--out", default=None, help="results JSON path")
     p.set_defaults(func=cmd_evaluate)
 
@@ -181,7 +175,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, KeyError) as error:
+    except (ValueError, FileNotFoundError, LookupError, CheckpointError) as error:
         print(f"yoeo {args.command}: error: {error}", file=sys.stderr)
         return 2
 

@@ -78,6 +78,7 @@ class YOEOConfig:
     actor: ActorConfig = field(default_factory=ActorConfig)
     nonparametric: NonParametricConfig = field(default_factory=NonParametricConfig)
     capture: Literal["auto", "cuda-graph", "none"] = "auto"  # CUDA-graph the training step on CUDA
+    compile_losses: bool = False  # torch.compile the loss computations (fuses their kernels; compiles ~1 min)
     log_interval: int = 1000  # steps between logged metrics
     diagnostics_states: int = 5000  # dataset states used for the Monte-Carlo diagnostics
 

@@ -26,18 +26,27 @@ def publication_revision(job_id: str) -> str:
 
 
 def registry_publisher(registry_dir: str | os.PathLike[str] | None = None) -> Publisher:
-    """A :data:`Publisher` that calls ``Registry(root).attach_results(policy_id, result, revision)`` with the
-    job's own revision (:func:`publication_revision`); a revision that already exists was written by an earlier
-    try of the same publication (revisions appear atomically) and counts as published."""
+    """A :data:`Publisher` that writes the job's results, with the checkpoint it evaluated, as a new revision
+    of the policy in the user registry (``registry_dir``).
+
+    The checkpoint may come from the user registry, the shipped one or the Hub; the revision is the job's own
+    (:func:`publication_revision`), so a revision that already exists was written by an earlier try of the
+    same publication (revisions appear atomically) and counts as published."""
 
     def publish(record: JobRecord) -> str:
-        from yoeo_policies.registry import Registry, RevisionExistsError, default_registry_dir, parse_policy_id
+        from yoeo_policies.registry import (
+            Registry, RevisionExistsError, default_registry_dir, locate_policy, parse_policy_id,
+        )
 
-        registry = Registry(registry_dir if registry_dir is not None else default_registry_dir())
+        root = registry_dir if registry_dir is not None else default_registry_dir()
         revision = publication_revision(record.id)
         policy_id = parse_policy_id(record.spec.policy)
         try:
-            entry = registry.attach_results(policy_id, record.result, revision=revision)
+            source = locate_policy(policy_id, registry_dir=root)
+            entry = Registry(root).publish(
+                source.path, policy_id.with_revision(None), record.result, revision=revision,
+                policy_kind=source.policy_kind, derived_from=str(source.policy_id or policy_id),
+            )
         except RevisionExistsError:
             return str(policy_id.with_revision(revision))
         return str(entry.id)
