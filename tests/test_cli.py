@@ -35,3 +35,26 @@ def test_bad_dataset_is_a_clear_error(tmp_path, capsys):
     assert code == 2
     err = capsys.readouterr().err
     assert "missing.hdf5" in err
+
+
+def test_env_id_given_on_the_command_line_is_recorded_in_the_checkpoint(tmp_path, capsys):
+    """A D4RL HDF5 file names no env; ``--env-id`` must reach the checkpoint so that evaluation finds the task."""
+    import h5py
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    path = tmp_path / "hopper.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"] = rng.normal(size=(200, 11)).astype(np.float32)
+        f["actions"] = rng.uniform(-1, 1, size=(200, 3)).astype(np.float32)
+        f["rewards"] = rng.normal(size=200).astype(np.float32)
+        f["terminals"] = np.eye(1, 200, 99, dtype=bool)[0]
+        f["timeouts"] = np.eye(1, 200, 199, dtype=bool)[0]
+    run = tmp_path / "run"
+    assert main(["train", "--dataset", str(path), "--env-id", "Hopper-v5", "--out", str(run), "--device", "cpu",
+                 "--value-steps", "2", "--q-steps", "2"]) == 0
+    assert json.loads((run / "checkpoint" / "config.json").read_text())["env_id"] == "Hopper-v5"
+    assert json.loads((run / "train_config.json").read_text())["env_id"] == "Hopper-v5"
+    capsys.readouterr()
+    assert main(["evaluate", str(run), "--episodes", "1", "--backend", "gymnasium"]) == 0
+    assert "Hopper-v5" in capsys.readouterr().out

@@ -1,11 +1,18 @@
 """The checkpoint directory: ``config.json`` + ``model.safetensors`` (+ ``optimizer.safetensors``), no pickle.
 
-``config.json`` holds the format name and version, the ``YOEOConfig``, the environment id, the observation and
-action spaces (see :mod:`yoeo_policies.spaces`), the observation adapter, the dataset the model was trained on
-(id, sha256, size, where to find it), the network dimensions, package versions, training progress and the sha256
-and size of every tensor file. ``model.safetensors`` holds the state dicts of ``value``, ``value_target``, ``q`` and
-``actor`` under those prefixes. ``optimizer.safetensors`` (optional, for resuming) holds the optimiser tensors; the
+``config.json`` holds the format name and version, the algorithm (``"yoeo"``, or ``"bc"`` for the behaviour-cloning
+baseline of :mod:`yoeo_policies.bc`; checkpoints without the entry are YOEO's) and its configuration
+(``yoeo_config`` or ``bc_config``), the environment id, the observation and action spaces (see
+:mod:`yoeo_policies.spaces`), the observation adapter, the dataset the model was trained on (id, sha256, size,
+where to find it), the network dimensions, package versions, training progress and the sha256 and size of every
+tensor file. A YOEO ``model.safetensors`` holds the state dicts of ``value``, ``value_target``, ``q`` and ``actor``
+under those prefixes. ``optimizer.safetensors`` (optional, for resuming) holds the optimiser tensors; the
 optimisers' hyperparameters are in ``config.json``.
+
+:func:`save_checkpoint` / :func:`load_checkpoint` read and write YOEO learners; :func:`write_checkpoint`,
+:func:`read_config`, :func:`read_tensors` and :func:`load_module_state` are the algorithm-independent parts that
+:mod:`yoeo_policies.bc` builds on. A loader given another algorithm's checkpoint raises
+:class:`AlgorithmMismatchError`.
 
 A checkpoint is written into a temporary sibling directory and renamed into place, so a reader sees the old
 checkpoint or the whole new one. Loading verifies the format, every checksum and every tensor shape and raises
@@ -23,7 +30,7 @@ import tempfile
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Protocol
 
 import gymnasium as gym
 import torch
@@ -41,11 +48,41 @@ CONFIG_FILE = "config.json"
 MODEL_FILE = "model.safetensors"
 OPTIMIZER_FILE = "optimizer.safetensors"
 MODULES = ("value", "value_target", "q", "actor")
+#: Algorithm -> the config.json entry holding its configuration.
+ALGORITHMS: dict[str, str] = {"yoeo": "yoeo_config", "bc": "bc_config"}
+_ALGORITHM_NAMES = {"yoeo": "YOEO", "bc": "behaviour-cloning (BC)"}
+_CONTENTS = {
+    "yoeo": "",
+    "bc": ": it holds one BC policy network, none of YOEO's value, Q and actor networks",
+}
+_HOW_TO_LOAD = {
+    "yoeo": "load it with ActorPolicy.from_pretrained(path) (or NonParametricPolicy's or Critic's), or "
+            "load_policy(path, kind='actor' | 'nonparametric' | 'critic')",
+    "bc": "load it with yoeo_policies.policies.BCPolicy.from_pretrained(path) or load_policy(path) "
+          "(kind 'auto' or 'bc')",
+}
 _SAFETENSORS_METADATA = {"format": "pt", "producer": FORMAT_NAME}
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint directory is missing, incomplete, corrupted, of another format version or of other shapes."""
+
+
+class AlgorithmMismatchError(CheckpointError):
+    """A checkpoint of another algorithm than the loader reads (a BC checkpoint has no YOEO networks, and a YOEO
+    checkpoint is no BC policy).
+
+    Attributes:
+        found: the checkpoint's algorithm.
+        expected: the algorithm the loader reads.
+    """
+
+    def __init__(self, directory: Path, found: str, expected: str) -> None:
+        super().__init__(
+            f"{directory} is a {_ALGORITHM_NAMES[found]} checkpoint, not a {_ALGORITHM_NAMES[expected]} one"
+            f"{_CONTENTS[found]}; {_HOW_TO_LOAD[found]}"
+        )
+        self.found, self.expected = found, expected
 
 
 @dataclass
@@ -168,7 +205,16 @@ def _model_tensors(learner: YOEOLearner) -> dict[str, torch.Tensor]:
     }
 
 
-def _optimizer_payload(learner: YOEOLearner) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+class OptimizedLearner(Protocol):
+    """What optimiser saving and restoring use of a learner (``YOEOLearner`` and ``BCLearner`` have it)."""
+
+    @property
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]: ...
+
+    def make_optimizers(self, capturable: bool = False) -> None: ...
+
+
+def optimizer_payload(learner: OptimizedLearner) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """Optimiser tensors (``{name}.{param}.{key}``) and the JSON rest (param groups, non-tensor state)."""
     tensors: dict[str, torch.Tensor] = {}
     groups: dict[str, Any] = {}
@@ -240,26 +286,56 @@ def save_checkpoint(
     Returns:
         the directory.
     """
+    entries = {
+        "algorithm": "yoeo",
+        "yoeo_config": learner.config.to_dict(),
+        "dims": {"obs_dim": int(learner.obs_dim), "act_dim": int(learner.act_dim)},
+        **CheckpointMetadata.coerce(metadata).to_json(),
+    }
+    return write_checkpoint(directory, entries, _model_tensors(learner),
+                            optimizer_payload(learner) if include_optimizer else None)
+
+
+def write_checkpoint(
+    directory: str | os.PathLike[str],
+    entries: Mapping[str, Any],
+    model_tensors: Mapping[str, torch.Tensor],
+    optimizer: tuple[Mapping[str, torch.Tensor], Mapping[str, Any]] | None = None,
+) -> Path:
+    """Write a checkpoint directory of any algorithm, atomically: a reader sees the old directory or the new one.
+
+    Args:
+        directory: the checkpoint directory. An existing checkpoint there is replaced; any other non-empty
+            directory is refused.
+        entries: the algorithm's part of ``config.json`` (``algorithm``, its configuration, ``dims`` and the
+            ``CheckpointMetadata.to_json()`` entries); ``format``, ``versions``, ``optimizer`` and ``files`` are
+            added here.
+        model_tensors: the tensors of ``model.safetensors`` (on the CPU, contiguous).
+        optimizer: optimiser tensors for ``optimizer.safetensors`` and their JSON rest, or ``None``.
+
+    Returns:
+        the directory.
+    """
     directory = Path(directory)
-    meta = CheckpointMetadata.coerce(metadata)
+    reserved = {"format", "versions", "optimizer", "files"} & set(entries)
+    if reserved:
+        raise ValueError(f"checkpoint entries {sorted(reserved)} are written by write_checkpoint itself")
     if directory.exists() and (not directory.is_dir() or (any(directory.iterdir()) and not _is_checkpoint(directory))):
         raise CheckpointError(f"{directory} exists and is not a yoeo-policies checkpoint; refusing to overwrite it")
     directory.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", suffix=".tmp", dir=directory.parent))
     try:
         files: dict[str, Any] = {}
-        _write_bytes(staging / MODEL_FILE, safetensors_save(_model_tensors(learner), metadata=_SAFETENSORS_METADATA))
+        _write_bytes(staging / MODEL_FILE, safetensors_save(dict(model_tensors), metadata=_SAFETENSORS_METADATA))
         files[MODEL_FILE] = _file_entry(staging / MODEL_FILE)
         optimizer_json = None
-        if include_optimizer:
-            tensors, optimizer_json = _optimizer_payload(learner)
-            _write_bytes(staging / OPTIMIZER_FILE, safetensors_save(tensors, metadata=_SAFETENSORS_METADATA))
+        if optimizer is not None:
+            tensors, optimizer_json = optimizer
+            _write_bytes(staging / OPTIMIZER_FILE, safetensors_save(dict(tensors), metadata=_SAFETENSORS_METADATA))
             files[OPTIMIZER_FILE] = _file_entry(staging / OPTIMIZER_FILE)
         config = {
             "format": {"name": FORMAT_NAME, "version": FORMAT_VERSION},
-            "yoeo_config": learner.config.to_dict(),
-            "dims": {"obs_dim": int(learner.obs_dim), "act_dim": int(learner.act_dim)},
-            **meta.to_json(),
+            **entries,
             "versions": package_versions(),
             "optimizer": optimizer_json,
             "files": files,
@@ -283,8 +359,33 @@ def save_checkpoint(
 # --------------------------------------------------------------------------------------------------- loading
 
 
-def read_config(directory: str | os.PathLike[str]) -> dict[str, Any]:
-    """The checked ``config.json`` of a checkpoint (format name and version verified)."""
+def checkpoint_algorithm(config: Mapping[str, Any]) -> str:
+    """The algorithm a checkpoint's ``config.json`` records: ``"yoeo"`` (also when absent, as in checkpoints
+    written before BC existed) or ``"bc"``.
+
+    Raises:
+        CheckpointError: an algorithm this version does not know.
+    """
+    algorithm = config.get("algorithm", "yoeo")
+    if algorithm not in ALGORITHMS:
+        raise CheckpointError(
+            f"the checkpoint records algorithm {algorithm!r}; this yoeo_policies "
+            f"({package_versions()['yoeo_policies']}) reads {', '.join(map(repr, ALGORITHMS))}"
+        )
+    return algorithm
+
+
+def read_config(directory: str | os.PathLike[str], algorithm: str | None = None) -> dict[str, Any]:
+    """The checked ``config.json`` of a checkpoint (format name and version, algorithm and entries verified).
+
+    Args:
+        directory: the checkpoint directory.
+        algorithm: the algorithm the caller reads; ``None`` accepts any known one.
+
+    Raises:
+        AlgorithmMismatchError: the checkpoint is of another algorithm than ``algorithm``.
+        CheckpointError: missing, unreadable, of another format or version, or incomplete.
+    """
     directory = Path(directory)
     if not directory.is_dir():
         raise CheckpointError(f"no checkpoint directory at {directory}")
@@ -303,18 +404,25 @@ def read_config(directory: str | os.PathLike[str]) -> dict[str, Any]:
             f"{directory} has checkpoint format version {fmt.get('version')!r}; this yoeo_policies "
             f"({package_versions()['yoeo_policies']}) reads version {FORMAT_VERSION} only"
         )
-    for key in ("yoeo_config", "dims", "files"):
+    try:
+        found = checkpoint_algorithm(config)
+    except CheckpointError as exc:
+        raise CheckpointError(f"{path}: {exc}") from None
+    if algorithm is not None and found != algorithm:
+        raise AlgorithmMismatchError(directory, found, algorithm)
+    for key in (ALGORITHMS[found], "dims", "files"):
         if key not in config:
             raise CheckpointError(f"{path} lacks the {key!r} entry; the checkpoint is incomplete")
     return config
 
 
 def read_metadata(directory: str | os.PathLike[str]) -> CheckpointMetadata:
-    """The metadata of a checkpoint, without loading any tensor."""
-    return _metadata_from_config(read_config(directory), Path(directory))
+    """The metadata of a checkpoint of any algorithm, without loading any tensor."""
+    return metadata_from_config(read_config(directory), Path(directory))
 
 
-def _metadata_from_config(config: dict[str, Any], directory: Path) -> CheckpointMetadata:
+def metadata_from_config(config: dict[str, Any], directory: Path) -> CheckpointMetadata:
+    """The ``CheckpointMetadata`` of a checked ``config.json`` (see :func:`read_config`) of ``directory``."""
     try:
         meta = CheckpointMetadata.coerce({k: config.get(k) for k in ("env_id", "observation_space", "action_space",
                                                                       "adapter", "dataset")})
@@ -326,7 +434,9 @@ def _metadata_from_config(config: dict[str, Any], directory: Path) -> Checkpoint
     return meta
 
 
-def _read_verified(directory: Path, name: str, files: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+def read_tensors(directory: Path, name: str, files: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+    """The tensors of safetensors file ``name`` after checking its size and sha256 against ``files`` (the
+    ``config.json`` entry)."""
     path = directory / name
     entry = files.get(name)
     if not isinstance(entry, Mapping) or "sha256" not in entry:
@@ -349,7 +459,12 @@ def _read_verified(directory: Path, name: str, files: Mapping[str, Any]) -> dict
         raise CheckpointError(f"{path} is not a readable safetensors file: {exc}") from exc
 
 
-def _check_and_load(module: torch.nn.Module, prefix: str, tensors: Mapping[str, torch.Tensor], path: Path) -> None:
+def load_module_state(module: torch.nn.Module, prefix: str, tensors: Mapping[str, torch.Tensor], path: Path) -> None:
+    """Load the ``prefix.*`` tensors into ``module`` after checking that the names and shapes are exactly its own.
+
+    Raises:
+        CheckpointError: missing, unexpected or differently shaped tensors (``path`` names the file).
+    """
     expected = module.state_dict()
     given = {k[len(prefix) + 1:]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
     missing = sorted(set(expected) - set(given))
@@ -371,8 +486,14 @@ def _check_and_load(module: torch.nn.Module, prefix: str, tensors: Mapping[str, 
     module.load_state_dict(given, strict=True)
 
 
-def _load_optimizers(learner: YOEOLearner, config: dict[str, Any], tensors: Mapping[str, torch.Tensor],
-                     path: Path, capturable: bool) -> None:
+def restore_optimizers(learner: OptimizedLearner, config: Mapping[str, Any], tensors: Mapping[str, torch.Tensor],
+                       path: Path, capturable: bool) -> None:
+    """Recreate the learner's optimisers and load their state: ``tensors`` from ``path`` (optimizer.safetensors)
+    and the JSON rest from ``config["optimizer"]``.
+
+    Raises:
+        CheckpointError: no or mismatching optimiser state.
+    """
     saved = config.get("optimizer")
     if not isinstance(saved, Mapping):
         raise CheckpointError(f"{path.parent / CONFIG_FILE} has no optimizer hyperparameters")
@@ -417,26 +538,27 @@ def load_checkpoint(
         capturable: create the restored optimisers capturable (CUDA-graph training).
 
     Raises:
+        AlgorithmMismatchError: a checkpoint of another algorithm (a behaviour-cloning baseline).
         CheckpointError: missing directory or file, unreadable JSON, other format version, sha256 or size
             mismatch (truncated or altered file), tensors that do not fit the configured networks.
     """
     directory = Path(directory)
-    config = read_config(directory)
-    metadata = _metadata_from_config(config, directory)
+    config = read_config(directory, algorithm="yoeo")
+    metadata = metadata_from_config(config, directory)
     try:
         yoeo_config = YOEOConfig.from_dict(config["yoeo_config"])
         obs_dim, act_dim = int(config["dims"]["obs_dim"]), int(config["dims"]["act_dim"])
     except (ValueError, TypeError, KeyError) as exc:
         raise CheckpointError(f"{directory / CONFIG_FILE} has an invalid configuration: {exc}") from exc
-    tensors = _read_verified(directory, MODEL_FILE, config["files"])
+    tensors = read_tensors(directory, MODEL_FILE, config["files"])
     learner = YOEOLearner(obs_dim, act_dim, yoeo_config)
     stray = sorted(k for k in tensors if k.split(".", 1)[0] not in MODULES)
     if stray:
         raise CheckpointError(f"{directory / MODEL_FILE} holds tensors of no known network: {stray[:5]}")
     for name in MODULES:
-        _check_and_load(getattr(learner, name), name, tensors, directory / MODEL_FILE)
+        load_module_state(getattr(learner, name), name, tensors, directory / MODEL_FILE)
     learner.to(device)
     if load_optimizer:
-        optimizer_tensors = _read_verified(directory, OPTIMIZER_FILE, config["files"])
-        _load_optimizers(learner, config, optimizer_tensors, directory / OPTIMIZER_FILE, capturable)
+        optimizer_tensors = read_tensors(directory, OPTIMIZER_FILE, config["files"])
+        restore_optimizers(learner, config, optimizer_tensors, directory / OPTIMIZER_FILE, capturable)
     return learner, metadata

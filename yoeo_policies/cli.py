@@ -1,4 +1,5 @@
-"""The ``yoeo`` command line: ``train``, ``evaluate`` and ``quickstart`` (the README's main job)."""
+"""The ``yoeo`` command line: ``train`` (YOEO, or ``--algorithm bc``), ``evaluate`` and ``quickstart`` (the README's
+main job)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from .bc import BCConfig
 from .checkpoint import CheckpointError
 from .config import YOEOConfig
 
@@ -54,6 +56,31 @@ def _env_spaces(env_id: str | None):
         env.close()
 
 
+_YOEO_ONLY = ("value_steps", "q_steps", "regularizer_weight")
+
+
+def _check_train_options(args: argparse.Namespace) -> None:
+    """Refuse options of the other algorithm before anything is loaded."""
+    if args.algorithm == "bc":
+        given = [f"--{name.replace('_', '-')}" for name in _YOEO_ONLY if getattr(args, name) is not None]
+        if given:
+            verb = "applies" if len(given) == 1 else "apply"
+            raise ValueError(f"{', '.join(given)} {verb} only to --algorithm yoeo; behaviour cloning has one stage "
+                             "of --steps")
+    elif args.steps is not None:
+        raise ValueError("--steps applies to --algorithm bc; YOEO's two stages take --value-steps and --q-steps")
+
+
+def _bc_config_from_args(args: argparse.Namespace) -> BCConfig:
+    config = BCConfig(seed=args.seed)
+    if args.config:
+        config = BCConfig.from_dict(json.loads(Path(args.config).read_text()))
+    if args.steps is not None:
+        config.steps = args.steps
+    config.validate()
+    return config
+
+
 def _config_from_args(args: argparse.Namespace, dataset_id: str) -> YOEOConfig:
     config = YOEOConfig.for_dataset(dataset_id, seed=args.seed)
     if args.config:
@@ -71,11 +98,22 @@ def _config_from_args(args: argparse.Namespace, dataset_id: str) -> YOEOConfig:
 def cmd_train(args: argparse.Namespace) -> int:
     from .trainer import train
 
+    _check_train_options(args)
     dataset = _load_dataset(args.dataset, args.download)
     observation_space, action_space = _env_spaces(args.env_id or dataset.env_id)
+    if args.algorithm == "bc":
+        from .bc import train_bc
+
+        bc = train_bc(dataset, _bc_config_from_args(args), out_dir=args.out, device=args.device,
+                      observation_space=observation_space, action_space=action_space,
+                      env_id=args.env_id or dataset.env_id)
+        print(json.dumps({"out": str(bc.out_dir), "algorithm": "bc", "timings": bc.timings,
+                          "dataset_mse": bc.dataset_mse}, indent=2))
+        return 0
     config = _config_from_args(args, dataset.dataset_id)
     result = train(dataset, config, out_dir=args.out, device=args.device,
-                   observation_space=observation_space, action_space=action_space)
+                   observation_space=observation_space, action_space=action_space,
+                   env_id=args.env_id or dataset.env_id)
     print(json.dumps({"out": str(result.out_dir), "timings": result.timings,
                       "stage1_value_vs_mc": result.diagnostics["stage1"]["ensemble_mean"],
                       "stage2_q_vs_mc": result.diagnostics["stage2"]["on_policy_min_q"]}, indent=2))
@@ -131,13 +169,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="yoeo", description="YOEO offline RL: train, evaluate, quickstart")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("train", help="train YOEO on an offline dataset and write a checkpoint directory")
+    p = sub.add_parser("train", help="train YOEO (or the behaviour-cloning baseline) on an offline dataset and "
+                                      "write a checkpoint directory")
+    p.add_argument("--algorithm", default="yoeo", choices=["yoeo", "bc"],
+                   help="yoeo (default), or bc: behaviour cloning with YOEO's actor network, the baseline")
     p.add_argument("--dataset", required=True, help="Minari id, D4RL HDF5 path, or synthetic:hopper[:STEPS]")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--env-id", default=None, help="Gymnasium env id (default: the dataset's)")
     p.add_argument("--device", default="auto")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--config", default=None, help="JSON file with a full YOEOConfig")
+    p.add_argument("--config", default=None, help="JSON file with a full YOEOConfig (a BCConfig with --algorithm bc)")
+    p.add_argument("--steps", type=int, default=None, help="bc: gradient steps (default 1M)")
     p.add_argument("--value-steps", type=int, default=None, help="stage-1 steps (default 1M)")
     p.add_argument("--q-steps", type=int, default=None, help="stage-2 steps (default 1M)")
     p.add_argument("--regularizer-weight", type=float, default=None, help="lambda (default 0.1, 1.0 medium-expert)")
@@ -150,8 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--backend", default="auto", choices=["auto", "warp", "gymnasium"])
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--policy-kind", default="auto", choices=["auto", "actor", "nonparametric"],
-                   help="auto: the kind the registry entry records, else the actor")
+    p.add_argument("--policy-kind", default="auto", choices=["auto", "actor", "nonparametric", "bc"],
+                   help="auto: the kind the registry entry records, else the checkpoint's own (the actor of a "
+                        "YOEO checkpoint, the policy of a behaviour-cloning one)")
     p.add_argument("--out", default=None, help="results JSON path")
     p.set_defaults(func=cmd_evaluate)
 

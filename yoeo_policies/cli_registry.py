@@ -71,7 +71,7 @@ def cmd_registry_list(args: argparse.Namespace) -> int:
 
 def cmd_publish(args: argparse.Namespace) -> int:
     """Publish a checkpoint (optionally evaluated first, or with a results file) as a new registry revision."""
-    from .registry import Registry, default_registry_dir, load_policy, parse_policy_id
+    from .registry import Registry, default_policy_kind, default_registry_dir, load_policy, parse_policy_id
 
     policy_id = parse_policy_id(args.policy_id)
     if args.evaluate and args.results:
@@ -87,7 +87,7 @@ def cmd_publish(args: argparse.Namespace) -> int:
     if args.evaluate:
         import evaluation
 
-        kind = kind or "actor"
+        kind = kind or default_policy_kind(directory)
         policy = load_policy(directory, kind=kind)
         task = evaluation.get_task(args.task).env_id if args.task else policy.env_id
         if not task:
@@ -136,6 +136,7 @@ def add_commands(subparsers: Any) -> None:
     p.add_argument("--backend", default="auto", choices=["auto", "warp", "gymnasium"], help="for --evaluate")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed: episode i resets with seed + i")
     p.add_argument("--task", default=None, help="task for --evaluate (default: the checkpoint's env)")
-    p.add_argument("--policy-kind", default=None, choices=["actor", "nonparametric"],
-                   help="the policy that is evaluated and that load_policy(kind='auto') gives (default actor)")
+    p.add_argument("--policy-kind", default=None, choices=["actor", "nonparametric", "bc"],
+                   help="the policy that is evaluated and that load_policy(kind='auto') gives (default: actor for "
+                        "a YOEO checkpoint, bc for a behaviour-cloning one)")
     p.set_defaults(func=_guarded(cmd_publish))

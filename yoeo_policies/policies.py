@@ -1,6 +1,7 @@
-"""Gymnasium-ready YOEO policies and critic: ``ActorPolicy`` (pi_phi), ``NonParametricPolicy`` (pi~), ``Critic``.
+"""Gymnasium-ready YOEO policies and critic: ``ActorPolicy`` (pi_phi), ``NonParametricPolicy`` (pi~), ``Critic``,
+and the behaviour-cloning baseline ``BCPolicy`` (:mod:`yoeo_policies.bc`).
 
-All three share the input handling: an observation (flat NumPy/torch vector, or a gymnasium ``Dict`` observation
+All of them share the input handling: an observation (flat NumPy/torch vector, or a gymnasium ``Dict`` observation
 flattened by the stored adapter) is checked for shape, dtype and finiteness before anything is computed, and a bad
 one raises ``ValueError`` naming the problem. NumPy in gives NumPy out (actions of the action space's dtype);
 torch in gives torch out (float32, on the input's device). The networks act in [-1, 1]^|A|; actions are mapped to
@@ -21,6 +22,7 @@ import numpy as np
 import torch
 
 from .algorithm import YOEOLearner
+from .bc import BCLearner, load_bc_checkpoint, save_bc_checkpoint
 from .checkpoint import CheckpointMetadata, DatasetRecord, load_checkpoint, save_checkpoint
 from .data.adapters import IdentityAdapter, ObservationAdapter, adapter_for_space, adapter_from_json
 from .data.episodes import EpisodeDataset
@@ -127,9 +129,12 @@ def _first(*spaces: gym.Space | None) -> gym.Space:
 class _LearnerPolicy:
     """Shared state and input handling of the policies and the critic: spaces, adapter, device, checkpointing."""
 
+    #: The networks this class reads; the YOEO classes refuse a BC network (whose actor expects standardised input).
+    _learner_type: type = YOEOLearner
+
     def __init__(
         self,
-        learner: YOEOLearner,
+        learner: YOEOLearner | BCLearner,
         *,
         env_id: str | None = None,
         observation_space: gym.Space | None = None,
@@ -137,6 +142,10 @@ class _LearnerPolicy:
         adapter: ObservationAdapter | Mapping[str, Any] | None = None,
         metadata: CheckpointMetadata | Mapping[str, Any] | None = None,
     ) -> None:
+        if not isinstance(learner, self._learner_type):
+            other = "BCPolicy" if isinstance(learner, BCLearner) else "ActorPolicy, NonParametricPolicy or Critic"
+            raise TypeError(f"{type(self).__name__} needs a {self._learner_type.__name__}, got "
+                            f"{type(learner).__name__}; use {other}")
         meta = CheckpointMetadata.coerce(metadata)
         default_obs, default_act = _default_spaces(learner.obs_dim, learner.act_dim)
         self.learner = learner
@@ -271,6 +280,12 @@ class _Policy(_LearnerPolicy):
         """Actions ``(B, act_dim)`` for checked observations: torch float32 or NumPy of the space's dtype."""
         raise NotImplementedError
 
+    def _env_actions(self, normalised: torch.Tensor, as_torch: bool) -> Array:
+        """Network actions in [-1, 1]^|A| mapped to the action space: torch float32, or NumPy of its dtype."""
+        if as_torch:
+            return self._actions.to_env_torch(normalised)
+        return self._actions.to_env_numpy(normalised.cpu().numpy())
+
     def _run(self, obs: Any, batched: bool | None) -> Array:
         tensor, is_batch, in_device = self._observations(obs, batched)
         with torch.no_grad():
@@ -292,7 +307,7 @@ class _Policy(_LearnerPolicy):
     ) -> tuple[Array, Any]:
         """Stable-Baselines3 interface: one observation or a batch; returns ``(action, state)``.
 
-        Both YOEO policies are deterministic and memoryless: ``deterministic`` and ``episode_start`` are accepted
+        The policies are deterministic and memoryless: ``deterministic`` and ``episode_start`` are accepted
         for compatibility and ``state`` is handed back unchanged.
         """
         return self._run(observation, batched=None), state
@@ -315,10 +330,42 @@ class ActorPolicy(_Policy):
     """
 
     def _act(self, obs: torch.Tensor, as_torch: bool) -> Array:
-        normalised = self.learner.actor(obs)
-        if as_torch:
-            return self._actions.to_env_torch(normalised)
-        return self._actions.to_env_numpy(normalised.cpu().numpy())
+        return self._env_actions(self.learner.actor(obs), as_torch)
+
+
+class BCPolicy(_Policy):
+    """The behaviour-cloning baseline: ``tanh(MLP((s - mu) / sigma))`` (:class:`~yoeo_policies.bc.BCLearner`),
+    rescaled to the action space.
+
+    The interface is :class:`ActorPolicy`'s: ``__call__`` for one observation, ``act`` for a batch, ``predict``,
+    ``reset``, NumPy or torch in and out, ``Dict`` observations through the stored adapter, ``env_id`` and the
+    spaces. It loads BC checkpoints only (YOEO's loaders refuse them, and it refuses YOEO's).
+
+    Args:
+        learner: the BC network.
+        env_id / observation_space / action_space / adapter / metadata: as for :class:`ActorPolicy`.
+    """
+
+    _learner_type = BCLearner
+
+    def _act(self, obs: torch.Tensor, as_torch: bool) -> Array:
+        return self._env_actions(self.learner(obs), as_torch)
+
+    def save_pretrained(self, directory: str | os.PathLike[str], include_optimizer: bool = False) -> Path:
+        """Write the network and this object's metadata as a BC checkpoint directory."""
+        return save_bc_checkpoint(directory, self.learner, self.metadata, include_optimizer=include_optimizer)
+
+    @classmethod
+    def from_pretrained(cls, directory: str | os.PathLike[str], device: str | torch.device = "cpu",
+                        **kwargs: Any) -> "BCPolicy":
+        """Load a BC checkpoint directory (``train_bc``'s ``checkpoint/`` or ``save_pretrained``'s).
+
+        Raises:
+            AlgorithmMismatchError: a YOEO checkpoint.
+            CheckpointError: a missing or damaged checkpoint.
+        """
+        learner, metadata = load_bc_checkpoint(directory, device=device)
+        return cls(learner, metadata=metadata, **kwargs)
 
 
 class NonParametricPolicy(_Policy):

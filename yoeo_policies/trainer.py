@@ -7,7 +7,7 @@ import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
 import numpy as np
 import torch
@@ -103,16 +103,27 @@ class MetricsLog:
         return row
 
 
-def _run_stage(
+class LoopSettings(Protocol):
+    """The fields of a configuration that :func:`run_steps` reads (``YOEOConfig`` and ``BCConfig`` have them)."""
+
+    capture: str  # "auto", "cuda-graph" or "none"
+    log_interval: int  # steps between logged metrics
+
+
+def run_steps(
     name: str,
     step_fn: Callable[[], dict[str, torch.Tensor]],
     steps: int,
-    config: YOEOConfig,
+    config: LoopSettings,
     device: torch.device,
     log: MetricsLog,
     progress: bool,
 ) -> float:
-    """Run ``steps`` updates; returns wall seconds."""
+    """Run ``steps`` updates of ``step_fn`` (CUDA-graph captured where ``config.capture`` says), logging its metrics
+    as stage ``name`` every ``config.log_interval`` steps and at the end; returns wall seconds.
+
+    The metrics are read back to the host only when they are logged.
+    """
     if steps == 0:
         return 0.0
     capture = should_capture(config.capture, device) and steps > 8
@@ -148,6 +159,7 @@ def train(
     observation_space: Any | None = None,
     action_space: Any | None = None,
     progress: bool = True,
+    env_id: str | None = None,
 ) -> TrainResult:
     """Train YOEO on an offline dataset.
 
@@ -160,15 +172,17 @@ def train(
         observation_space / action_space: the environment's spaces (recorded in the checkpoint; the action
             space's bounds define the normalised action box).
         progress: show progress bars.
+        env_id: the Gymnasium env id the policies are for (default: the dataset's).
     """
     config = config or YOEOConfig()
     config.validate()
+    env_id = env_id or dataset.env_id
     device = resolve_device(device)
     out_path = Path(out_dir) if out_dir is not None else None
     if out_path is not None:
         out_path.mkdir(parents=True, exist_ok=True)
         atomic_write_json(out_path / "train_config.json", {
-            "yoeo": config.to_dict(), "dataset_id": dataset.dataset_id, "env_id": dataset.env_id,
+            "yoeo": config.to_dict(), "dataset_id": dataset.dataset_id, "env_id": env_id,
             "device": str(device), "dataset_sha256": dataset.sha256(),
         })
     seed_everything(config.seed)
@@ -189,12 +203,12 @@ def train(
     diag_mc = sampler.mc_returns[rows_t].cpu().numpy()
 
     value_members, q_members, batch = config.value.ensemble_size, config.action_value.ensemble_size, config.batch_size
-    timings["stage1_seconds"] = _run_stage(
+    timings["stage1_seconds"] = run_steps(
         "stage1", lambda: learner.value_step(sampler.sample(batch, value_members)),
         config.value.steps, config, device, log, progress)
     report["stage1"] = diagnostics.value_diagnostics(learner.value, diag_obs, diag_mc)
 
-    timings["stage2_seconds"] = _run_stage(
+    timings["stage2_seconds"] = run_steps(
         "stage2", lambda: learner.action_value_step(sampler.sample(batch, q_members)),
         config.action_value.steps, config, device, log, progress)
     stage2, arrays = diagnostics.action_value_diagnostics(learner.q, learner.value, diag_obs, diag_actions, diag_mc)
@@ -206,7 +220,7 @@ def train(
             out_path / "diagnostics.png", diag_mc, expectation, arrays["q_data"], arrays["q_uniform"],
             title=f"YOEO diagnostics: {dataset.dataset_id}")
         atomic_write_json(out_path / "diagnostics.json", _finite(report))
-        _save(out_path, learner, dataset, config, observation_space, action_space, timings)
+        _save(out_path, learner, dataset, config, observation_space, action_space, timings, env_id)
     return TrainResult(learner, out_path, report, timings, log.history)
 
 
@@ -222,11 +236,11 @@ def _finite(obj: Any) -> Any:
 
 
 def _save(out_path: Path, learner: YOEOLearner, dataset: EpisodeDataset, config: YOEOConfig,
-          observation_space: Any, action_space: Any, timings: dict[str, float]) -> None:
+          observation_space: Any, action_space: Any, timings: dict[str, float], env_id: str | None) -> None:
     from .checkpoint import CheckpointMetadata, DatasetRecord, save_checkpoint
 
     save_checkpoint(out_path / "checkpoint", learner, CheckpointMetadata(
-        env_id=dataset.env_id,
+        env_id=env_id,
         observation_space=observation_space,
         action_space=action_space,
         adapter=dict(dataset.adapter),

@@ -23,8 +23,9 @@ from .errors import (
 )
 from .hub import download_snapshot, hub_allowed, push_to_hub
 from .ids import LATEST, PolicyId, parse_policy_id
-from .loader import PolicyLocation, load_policy, locate_policy
+from .loader import PolicyLocation, default_policy_kind, load_policy, locate_policy
 from .store import (
+    ALGORITHM_KINDS,
     POLICY_KINDS,
     Registry,
     RegistryEntry,
@@ -34,6 +35,7 @@ from .store import (
 )
 
 __all__ = [
+    "ALGORITHM_KINDS",
     "HubUnavailableError",
     "InvalidEvalResultsError",
     "InvalidPolicyIdError",
@@ -48,6 +50,7 @@ __all__ = [
     "RegistryError",
     "RegistryIntegrityError",
     "RevisionExistsError",
+    "default_policy_kind",
     "default_registry_dir",
     "download_snapshot",
     "hub_allowed",

@@ -10,10 +10,12 @@ from typing import Any
 
 import torch
 
+from ..checkpoint import checkpoint_algorithm, read_config
 from .errors import InvalidPolicyIdError, PolicyNotFoundError
 from .hub import HUB_ENV, download_snapshot, hub_allowed
 from .ids import PolicyId, parse_policy_id
 from .store import (
+    ALGORITHM_KINDS,
     MANIFEST_FILE,
     POLICY_KINDS,
     Registry,
@@ -103,6 +105,19 @@ def locate_policy(
     raise PolicyNotFoundError(f"policy {str(pid)!r} not found; looked in: " + "; ".join(looked))
 
 
+def default_policy_kind(directory: str | os.PathLike[str]) -> str:
+    """The policy a checkpoint gives with ``kind="auto"`` when no registry entry records one: the BC policy of a
+    behaviour-cloning checkpoint, the actor of a YOEO one.
+
+    Args:
+        directory: a checkpoint directory or a training output directory holding ``checkpoint/``.
+
+    Raises:
+        CheckpointError: not a readable checkpoint.
+    """
+    return ALGORITHM_KINDS[checkpoint_algorithm(read_config(checkpoint_dir_of(directory)))][0]
+
+
 def load_policy(
     id_or_path: str | os.PathLike[str] | PolicyId,
     kind: str = "auto",
@@ -116,9 +131,11 @@ def load_policy(
 
     Args:
         id_or_path: a training output directory, a checkpoint directory, or ``org/name[@revision]``.
-        kind: ``"actor"`` (:class:`~yoeo_policies.policies.ActorPolicy`), ``"nonparametric"``
-            (:class:`~yoeo_policies.policies.NonParametricPolicy`), ``"critic"``
-            (:class:`~yoeo_policies.policies.Critic`) or ``"auto"``: the kind the publisher recorded, else actor.
+        kind: for a YOEO checkpoint ``"actor"`` (:class:`~yoeo_policies.policies.ActorPolicy`),
+            ``"nonparametric"`` (:class:`~yoeo_policies.policies.NonParametricPolicy`) or ``"critic"``
+            (:class:`~yoeo_policies.policies.Critic`); for a behaviour-cloning checkpoint ``"bc"``
+            (:class:`~yoeo_policies.policies.BCPolicy`); ``"auto"``: the kind the publisher recorded, else the
+            checkpoint's own (see :func:`default_policy_kind`).
         device: where the networks go.
         dataset: the training dataset for the non-parametric policy (default: its recorded source).
         registry_dir: the user registry (default :func:`default_registry_dir`).
@@ -128,14 +145,16 @@ def load_policy(
     Raises:
         ValueError: unknown ``kind``, or options for another kind.
         PolicyNotFoundError: nothing matched (the message lists where it looked).
+        AlgorithmMismatchError: a kind of another algorithm than the checkpoint's (``"nonparametric"`` for a
+            BC checkpoint, ``"bc"`` for a YOEO one).
         RegistryIntegrityError / CheckpointError: files that fail their checksums.
     """
-    from ..policies import ActorPolicy, Critic, NonParametricPolicy
+    from ..policies import ActorPolicy, BCPolicy, Critic, NonParametricPolicy
 
     if kind not in KINDS:
         raise ValueError(f"unknown policy kind {kind!r}; choose one of {', '.join(KINDS)}")
     location = locate_policy(id_or_path, registry_dir=registry_dir, allow_hub=allow_hub)
-    chosen = (location.policy_kind or "actor") if kind == "auto" else kind
+    chosen = (location.policy_kind or default_policy_kind(location.path)) if kind == "auto" else kind
     if chosen != "nonparametric" and (dataset is not None or kwargs):
         extra = sorted(kwargs) + (["dataset"] if dataset is not None else [])
         raise ValueError(f"{', '.join(extra)} only apply to kind='nonparametric'; the {chosen} policy takes none")
@@ -143,4 +162,6 @@ def load_policy(
         return NonParametricPolicy.from_pretrained(location.path, dataset=dataset, device=device, **kwargs)
     if chosen == "critic":
         return Critic.from_pretrained(location.path, device=device)
+    if chosen == "bc":
+        return BCPolicy.from_pretrained(location.path, device=device)
     return ActorPolicy.from_pretrained(location.path, device=device)

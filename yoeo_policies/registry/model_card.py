@@ -286,20 +286,31 @@ def render_model_card(
     env_id = checkpoint_config.get("env_id")
     dataset = checkpoint_config.get("dataset") or {}
     dataset_id = dataset.get("id")
+    bc = checkpoint_config.get("algorithm") == "bc"
     front: dict[str, Any] = {
         "library_name": "yoeo-policies",
         "pipeline_tag": "reinforcement-learning",
-        "tags": [t for t in ("reinforcement-learning", "offline-reinforcement-learning", "yoeo", env_id) if t],
+        "tags": [t for t in ("reinforcement-learning", "offline-reinforcement-learning",
+                             "behavior-cloning" if bc else "yoeo", env_id) if t],
     }
     if payload is not None:
         front["model-index"] = model_index(policy_id, payload, dataset_id)
 
-    kind = policy_kind or "actor (default) or nonparametric"
+    where = f"for `{env_id or 'unknown env'}`, trained on dataset `{dataset_id or 'unknown'}`"
+    if bc:
+        description = (f"A behaviour-cloning (BC) baseline {where}: YOEO's actor network regressed onto the "
+                       "dataset's actions (mean squared error), the reference that shows what YOEO adds. "
+                       "Policy kind: bc.")
+        usage = f"policy = load_policy({policy_id!r})  # the BC policy"
+    else:
+        kind = policy_kind or "actor (default) or nonparametric"
+        description = (f"A YOEO (You Only Evaluate Once, Goo & Niekum 2021) offline RL checkpoint {where}. "
+                       f"Policy kind: {kind}.")
+        usage = f"policy = load_policy({policy_id!r})  # kind='nonparametric' for the dataset-action policy"
     lines = [
         "---", to_yaml(front).rstrip("\n"), "---", "",
         f"# {policy_id}", "",
-        f"A YOEO (You Only Evaluate Once, Goo & Niekum 2021) offline RL checkpoint for `{env_id or 'unknown env'}`,"
-        f" trained on dataset `{dataset_id or 'unknown'}`. Policy kind: {kind}.", "",
+        description, "",
     ]
     if payload is None:
         lines += ["## Evaluation", "", "Not evaluated yet: this revision carries no `eval_results.json`.", ""]
@@ -329,7 +340,7 @@ def render_model_card(
         lines += ["- per-episode seeds and returns: `eval_results.json`", ""]
     training = checkpoint_config.get("training") or {}
     lines += ["## Usage", "", "```python", "from yoeo_policies import load_policy", "",
-              f"policy = load_policy({policy_id!r})  # kind='nonparametric' for the dataset-action policy",
+              usage,
               "action = policy(observation)", "```", "",
               "## Provenance", ""]
     if dataset:

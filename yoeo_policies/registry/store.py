@@ -35,7 +35,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
 from .._io import atomic_write_json, atomic_write_text, sha256_file
-from ..checkpoint import CONFIG_FILE, CheckpointError, load_checkpoint, read_config
+from ..bc import load_bc_checkpoint
+from ..checkpoint import CONFIG_FILE, CheckpointError, checkpoint_algorithm, load_checkpoint, read_config
 from .errors import (
     PolicyNotFoundError,
     ReadOnlyRegistryError,
@@ -59,7 +60,9 @@ MANIFEST_FILE = "manifest.json"
 MANIFEST_FORMAT = "yoeo-policies-registry-entry"
 MANIFEST_VERSION = 1
 LATEST_FILE = "latest"
-POLICY_KINDS = ("actor", "nonparametric", "critic")
+#: The policies (and the critic) each checkpoint algorithm gives; the first is its default.
+ALGORITHM_KINDS: dict[str, tuple[str, ...]] = {"yoeo": ("actor", "nonparametric", "critic"), "bc": ("bc",)}
+POLICY_KINDS = tuple(kind for kinds in ALGORITHM_KINDS.values() for kind in kinds)
 _AUTO_REVISION = re.compile(r"r([1-9][0-9]*)")
 
 
@@ -97,7 +100,7 @@ class RegistryEntry:
         task: Gymnasium id it was evaluated on (else the checkpoint's environment).
         dataset: id of the training dataset, if recorded.
         policy_kind: ``"actor"``, ``"nonparametric"`` or ``"critic"`` when the publisher said which; ``None``
-            otherwise (the checkpoint holds all networks).
+            otherwise (the checkpoint holds all networks); ``"bc"`` for a behaviour-cloning baseline.
         score_mean / score_std / score_sem: D4RL normalised score over the evaluation's episodes.
         mean_return: mean episode return.
         episodes: number of evaluation episodes.
@@ -257,6 +260,26 @@ def _checked_kind(kind: str | None) -> str | None:
     if kind is not None and kind not in POLICY_KINDS:
         raise ValueError(f"unknown policy kind {kind!r}; choose one of {', '.join(POLICY_KINDS)}")
     return kind
+
+
+def _kind_for(algorithm: str, kind: str | None, source: Path) -> str | None:
+    """The policy kind to record for a checkpoint of ``algorithm``: ``kind`` if it applies, the only kind of a
+    single-policy algorithm (BC) when none is given."""
+    kinds = ALGORITHM_KINDS[algorithm]
+    if kind is None:
+        return kinds[0] if len(kinds) == 1 else None
+    if kind not in kinds:
+        raise ValueError(f"policy kind {kind!r} does not apply to {source}: it is a {algorithm!r} checkpoint, whose "
+                         f"kinds are {', '.join(kinds)}")
+    return kind
+
+
+def _verify_loadable(directory: Path, algorithm: str) -> None:
+    """Load the checkpoint with its algorithm's loader: every tensor fits the networks config.json describes."""
+    if algorithm == "bc":
+        load_bc_checkpoint(directory)
+    else:
+        load_checkpoint(directory)
 
 
 def _checkpoint_files(source: Path) -> tuple[dict[str, Any], list[str]]:
@@ -469,7 +492,8 @@ class Registry:
                 and summarised in the model card; its task must be the checkpoint's environment.
             revision: the new revision's name; default the next ``rN``.
             policy_kind: which policy the results (and ``load_policy(kind="auto")``) use: ``"actor"``,
-                ``"nonparametric"`` or ``"critic"``.
+                ``"nonparametric"`` or ``"critic"`` for a YOEO checkpoint; a behaviour-cloning checkpoint is
+                always ``"bc"`` (the default for it).
             derived_from: id of the revision whose checkpoint this copies (set by :meth:`attach_results`).
 
         Returns:
@@ -481,6 +505,7 @@ class Registry:
             InvalidPolicyIdError: unsafe or malformed id or revision (also ``"latest"``, which is reserved).
             CheckpointError: the source is not a complete, intact checkpoint.
             InvalidEvalResultsError: malformed results, or results for another task.
+            ValueError: a policy kind of another algorithm than the checkpoint's.
         """
         self._writable(f"publish {policy_id}")
         pid = parse_policy_id(policy_id)
@@ -494,6 +519,8 @@ class Registry:
         policy_kind = _checked_kind(policy_kind)
         source = checkpoint_dir_of(checkpoint_dir)
         config, names = _checkpoint_files(source)
+        algorithm = checkpoint_algorithm(config)
+        policy_kind = _kind_for(algorithm, policy_kind, source)
         payload = None if eval_results is None else eval_results_payload(eval_results, config.get("env_id"))
 
         policy_dir = self._policy_dir(pid)
@@ -514,7 +541,7 @@ class Registry:
                 for name in names:
                     _copy_durably(source / name, staging / name)
                 _checkpoint_files(staging)
-                load_checkpoint(staging)  # every tensor fits the networks config.json describes
+                _verify_loadable(staging, algorithm)
                 if payload is not None:
                     payload["policy_id"] = str(full_id)
                     payload["checkpoint_files"] = config["files"]
