@@ -46,14 +46,29 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
 
 
-def replace_directory(directory: Path, fill: Callable[[Path], None]) -> None:
+def fsync_dir(path: str | os.PathLike[str]) -> None:
+    """Flush a directory's entries (new names, renames) to disk where the platform allows it."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def replace_directory(directory: str | os.PathLike[str], fill: Callable[[Path], None]) -> Path:
     """Build a directory in a temporary sibling with ``fill(staging)`` and rename it into place, so readers
-    see the old directory or the whole new one."""
+    see the old directory or the whole new one; returns the directory."""
     directory = Path(directory)
     directory.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", suffix=".tmp", dir=directory.parent))
     try:
         fill(staging)
+        fsync_dir(staging)
         if directory.exists():
             retired = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", suffix=".old", dir=directory.parent))
             os.rename(directory, retired / directory.name)
@@ -61,6 +76,8 @@ def replace_directory(directory: Path, fill: Callable[[Path], None]) -> None:
             shutil.rmtree(retired, ignore_errors=True)
         else:
             os.rename(staging, directory)
+        fsync_dir(directory.parent)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+    return directory

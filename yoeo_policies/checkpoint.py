@@ -25,8 +25,6 @@ import hashlib
 import json
 import os
 import platform
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -37,7 +35,7 @@ import torch
 from safetensors.torch import load as safetensors_load
 from safetensors.torch import save as safetensors_save
 
-from ._io import atomic_write_json, sha256_file
+from ._io import atomic_write_json, replace_directory, sha256_file
 from .algorithm import YOEOLearner
 from .config import YOEOConfig
 from .spaces import space_from_json, space_to_json
@@ -246,19 +244,6 @@ def _write_bytes(path: Path, data: bytes) -> None:
         os.fsync(handle.fileno())
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def _is_checkpoint(directory: Path) -> bool:
     try:
         config = json.loads((directory / CONFIG_FILE).read_text())
@@ -322,9 +307,8 @@ def write_checkpoint(
         raise ValueError(f"checkpoint entries {sorted(reserved)} are written by write_checkpoint itself")
     if directory.exists() and (not directory.is_dir() or (any(directory.iterdir()) and not _is_checkpoint(directory))):
         raise CheckpointError(f"{directory} exists and is not a yoeo-policies checkpoint; refusing to overwrite it")
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", suffix=".tmp", dir=directory.parent))
-    try:
+
+    def fill(staging: Path) -> None:
         files: dict[str, Any] = {}
         _write_bytes(staging / MODEL_FILE, safetensors_save(dict(model_tensors), metadata=_SAFETENSORS_METADATA))
         files[MODEL_FILE] = _file_entry(staging / MODEL_FILE)
@@ -333,27 +317,15 @@ def write_checkpoint(
             tensors, optimizer_json = optimizer
             _write_bytes(staging / OPTIMIZER_FILE, safetensors_save(dict(tensors), metadata=_SAFETENSORS_METADATA))
             files[OPTIMIZER_FILE] = _file_entry(staging / OPTIMIZER_FILE)
-        config = {
+        atomic_write_json(staging / CONFIG_FILE, {
             "format": {"name": FORMAT_NAME, "version": FORMAT_VERSION},
             **entries,
             "versions": package_versions(),
             "optimizer": optimizer_json,
             "files": files,
-        }
-        atomic_write_json(staging / CONFIG_FILE, config)
-        _fsync_dir(staging)
-        if directory.exists():
-            retired = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", suffix=".old", dir=directory.parent))
-            os.rename(directory, retired / directory.name)
-            os.rename(staging, directory)
-            shutil.rmtree(retired, ignore_errors=True)
-        else:
-            os.rename(staging, directory)
-        _fsync_dir(directory.parent)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    return directory
+        })
+
+    return replace_directory(directory, fill)
 
 
 # --------------------------------------------------------------------------------------------------- loading

@@ -420,7 +420,9 @@ class _JointMove(_Phase):
     def done(self, ctx: _Context, t: int) -> bool:
         if t + 1 < self.duration:
             return False
-        return np.linalg.norm(ctx.ee_obs() - self.goal_pos) < self.tol or t + 1 >= self.duration + self.patience
+        # settled in joint space too: a lagging wrist turns the fingers even when the position is right
+        arrived = np.linalg.norm(ctx.ee_obs() - self.goal_pos) < self.tol and np.abs(ctx.q_obs - self.q1).max() < 0.03
+        return arrived or t + 1 >= self.duration + self.patience
 
 
 class _TimedPath(_Phase):

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
-from .._io import atomic_write_json, atomic_write_text, sha256_file
+from .._io import atomic_write_json, atomic_write_text, fsync_dir, sha256_file
 from ..bc import load_bc_checkpoint
 from ..checkpoint import CONFIG_FILE, CheckpointError, checkpoint_algorithm, load_checkpoint, read_config
 from .errors import (
@@ -223,15 +223,6 @@ def verify_entry_dir(directory: Path, snapshot: bool = False) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------------------------------- helpers
-
-
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
 
 
 def _copy_durably(source: Path, target: Path) -> None:
@@ -563,7 +554,7 @@ class Registry:
                 }
                 atomic_write_json(staging / MANIFEST_FILE, manifest)
                 verify_entry_dir(staging)
-                _fsync_dir(staging)
+                fsync_dir(staging)
                 try:
                     os.rename(staging, final)
                 except OSError as exc:
@@ -574,7 +565,7 @@ class Registry:
                 shutil.rmtree(staging, ignore_errors=True)
                 raise
             atomic_write_text(policy_dir / LATEST_FILE, revision + "\n")
-            _fsync_dir(policy_dir)
+            fsync_dir(policy_dir)
         return self._entry(full_id)
 
     def attach_results(
