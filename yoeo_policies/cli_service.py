@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from evaluation.service.jobs import POLICY_KINDS
+
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """Add the service's sub-commands to the ``yoeo`` parser."""
@@ -43,7 +45,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--backend", default="auto", choices=["auto", "warp", "gymnasium"])
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--policy-kind", default="auto", choices=["auto", "actor", "nonparametric"])
+    p.add_argument("--policy-kind", default="auto", choices=list(POLICY_KINDS))
     p.add_argument("--max-episode-steps", type=int, default=None, help="shorter episodes (scores not comparable)")
     p.add_argument("--publish", action="store_true", help="attach the results to the policy's registry entry")
     p.add_argument("--wait", action="store_true", help="wait for the job and print its result")

@@ -10,7 +10,7 @@ from typing import Any, Mapping
 from evaluation.api import BACKENDS
 from evaluation.tasks import resolve_task_id
 
-POLICY_KINDS = ("auto", "actor", "nonparametric")
+POLICY_KINDS = ("auto", "actor", "nonparametric", "bc")
 
 
 class JobState(str, enum.Enum):
@@ -53,7 +53,7 @@ class JobSpec:
         episodes: episodes to run (>= 1); episode ``i`` resets with ``seed + i``.
         backend: ``"auto"``, ``"warp"`` or ``"gymnasium"``.
         seed: evaluation seed (>= 0).
-        policy_kind: ``"auto"``, ``"actor"`` or ``"nonparametric"`` (``load_policy``'s ``kind``).
+        policy_kind: ``"auto"``, ``"actor"``, ``"nonparametric"`` or ``"bc"`` (``load_policy``'s ``kind``).
         publish: attach the results to the policy's registry entry once the job is done.
         max_episode_steps: episode limit override for quick runs (scores then not comparable with D4RL's).
     """

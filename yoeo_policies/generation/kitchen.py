@@ -393,7 +393,7 @@ class _JointMove(_Phase):
     and the cheaper solution is taken; the phases that follow keep the commanded orientation.
     """
 
-    haste = 1.2
+    haste = 1.5
 
     def __init__(self, name: str, pose: PoseFn, gripper: float, tol: float = 0.02, patience: int = 25) -> None:
         self.name, self.pose, self.gripper, self.tol, self.patience = name, pose, gripper, tol, patience
