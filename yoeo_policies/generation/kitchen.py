@@ -197,6 +197,9 @@ class KitchenKinematics:
         self._arm = mujoco.MjData(model)
         self._scene = mujoco.MjData(model)
         self._moved = mujoco.MjData(model)
+        self._check = mujoco.MjData(model)
+        robot_bodies = {i for i in range(model.nbody) if model.body(i).name.startswith("panda0_")}
+        self._robot_geom = np.array([int(model.geom_bodyid[g]) in robot_bodies for g in range(model.ngeom)])
         self.site = int(model.site(self.SITE).id)
         bound = np.asarray(pos_bound, dtype=np.float64)[:_ARM]
         self.lower = np.maximum(model.jnt_range[:_ARM, 0], bound[:, 0]) + 0.02
@@ -313,6 +316,22 @@ class KitchenKinematics:
             )
         return best, best_cost
 
+    def collides(self, q: np.ndarray, fingers: float) -> bool:
+        """Whether the arm at ``q`` with both fingers at ``fingers`` penetrates the scene (or the kettle) by more
+        than 2 mm."""
+        model, d = self.model, self._check
+        d.qpos[:] = self._scene.qpos
+        d.qpos[:_ARM] = q
+        d.qpos[_ARM:_ROBOT] = fingers
+        mujoco.mj_kinematics(model, d)
+        mujoco.mj_collision(model, d)
+        for contact in d.contact[: d.ncon]:
+            robot1 = self._robot_geom[contact.geom1]
+            robot2 = self._robot_geom[contact.geom2]
+            if robot1 != robot2 and contact.dist < -0.002:
+                return True
+        return False
+
     def gravity(self, q: np.ndarray, fingers: np.ndarray) -> np.ndarray:
         """Generalised gravity (and zero-velocity bias) forces on the robot joints (9) at ``q``."""
         d = self._arm
@@ -390,38 +409,72 @@ class _JointMove(_Phase):
     """Move in joint space to the inverse-kinematics solution of a pose (large reconfigurations, approaches).
 
     The parallel gripper is symmetric, so the pose turned by half a turn about the approach axis is solved too
-    and the cheaper solution is taken; the phases that follow keep the commanded orientation.
+    and the cheaper solution is taken; the phases that follow keep the commanded orientation. When the straight
+    joint-space line would sweep the arm through the scene, the move goes through a via pose instead: the start
+    or the goal pulled back toward the robot, or raised (the first candidate whose two legs are clear).
     """
 
-    haste = 1.5
+    _samples = 10  # collision checks along each leg
+    rush = 1.3  # free-space moves are planned past the arm's speed: it then runs at full force (time-optimal)
 
-    def __init__(self, name: str, pose: PoseFn, gripper: float, tol: float = 0.02, patience: int = 25) -> None:
+    def __init__(self, name: str, pose: PoseFn, gripper: float, tol: float = 0.02, settle: float = 0.03,
+                 patience: int = 25) -> None:
         self.name, self.pose, self.gripper, self.tol, self.patience = name, pose, gripper, tol, patience
+        self.settle = settle
+
+    def _clear(self, ctx: _Context, q_from: np.ndarray, q_to: np.ndarray) -> bool:
+        return not any(ctx.kin.collides(q_from + s * (q_to - q_from), self.gripper)
+                       for s in np.linspace(0.0, 1.0, self._samples + 1)[1:])
+
+    def _via(self, ctx: _Context, q0: np.ndarray, q1: np.ndarray) -> list[np.ndarray]:
+        p0, r0 = ctx.kin.ee_pose(q0)
+        p1, r1 = ctx.kin.ee_pose(q1)
+        back = np.array([0.0, -0.15, 0.0])
+        up = np.array([0.0, 0.0, 0.12])
+        middle = 0.5 * (p0 + p1)
+        candidates = [(p1 + back, r1), (p0 + back, r0), (middle + back + up, r1), (middle + up, r1),
+                      (p1 + 2 * back, r1)]
+        for pos, rot in candidates:
+            try:
+                q_via, _ = ctx.kin.solve(pos, rot, q0, restarts=4)
+            except KitchenControllerError:
+                continue
+            if ctx.kin.collides(q_via, self.gripper):
+                continue
+            if self._clear(ctx, q0, q_via) and self._clear(ctx, q_via, q1):
+                return [q0, q_via, q1]
+        return [q0, q1]
 
     def start(self, ctx: _Context) -> None:
         self.goal_pos, goal_rot = self.pose(ctx)
-        self.q0 = ctx.q_cmd.copy()
+        q0 = ctx.q_cmd.copy()
         flipped = goal_rot @ np.diag([-1.0, -1.0, 1.0])
         solutions = []
         for rot in (goal_rot, flipped):
             try:
-                solutions.append(ctx.kin.solve(self.goal_pos, rot, self.q0))
+                solutions.append(ctx.kin.solve(self.goal_pos, rot, q0))
             except KitchenControllerError:
                 continue
         if not solutions:
             raise KitchenControllerError(f"{self.name}: the approach pose is out of reach")
         self.q1 = min(solutions, key=lambda s: s[1])[0]
-        # free-space moves may run the servo at full action, lagging a little behind the joint-space line
-        self.duration = max(1, math.ceil(ctx.joint_steps(self.q0, self.q1) / self.haste))
+        self.path = [q0, self.q1] if self._clear(ctx, q0, self.q1) else self._via(ctx, q0, self.q1)
+        legs = [ctx.joint_steps(a, b) for a, b in zip(self.path[:-1], self.path[1:])]
+        self.breaks = np.concatenate([[0.0], np.cumsum(legs) / np.sum(legs)])
+        self.duration = max(1, math.ceil(sum(legs) / self.rush))
 
     def command(self, ctx: _Context, t: int) -> np.ndarray:
-        return self.q0 + _profile((t + 1) / self.duration) * (self.q1 - self.q0)
+        s = _profile((t + 1) / self.duration)
+        leg = min(int(np.searchsorted(self.breaks, s, side="right")) - 1, len(self.path) - 2)
+        local = (s - self.breaks[leg]) / max(self.breaks[leg + 1] - self.breaks[leg], 1e-12)
+        return self.path[leg] + min(local, 1.0) * (self.path[leg + 1] - self.path[leg])
 
     def done(self, ctx: _Context, t: int) -> bool:
         if t + 1 < self.duration:
             return False
         # settled in joint space too: a lagging wrist turns the fingers even when the position is right
-        arrived = np.linalg.norm(ctx.ee_obs() - self.goal_pos) < self.tol and np.abs(ctx.q_obs - self.q1).max() < 0.03
+        arrived = (np.linalg.norm(ctx.ee_obs() - self.goal_pos) < self.tol
+                   and np.abs(ctx.q_obs - self.q1).max() < self.settle)
         return arrived or t + 1 >= self.duration + self.patience
 
 
@@ -442,6 +495,7 @@ class _TimedPath(_Phase):
         raise NotImplementedError
 
     def command(self, ctx: _Context, t: int) -> np.ndarray:
+        self.elapsed = t + 1
         tick = 1.0
         for _ in range(4):
             clock = min(self.clock + tick, float(self.duration))
@@ -454,7 +508,8 @@ class _TimedPath(_Phase):
         return q
 
     def at_end(self) -> bool:
-        return self.clock >= self.duration
+        """The path is done, or the slowed clock has run three times over (a stuck hand gives up the attempt)."""
+        return self.clock >= self.duration or getattr(self, "elapsed", 0) > 3 * self.duration + 30
 
 
 class _CartesianMove(_TimedPath):
@@ -563,10 +618,10 @@ class HumanNoise:
     :meth:`none` gives the nominal controller (no variation at all).
     """
 
-    speed_range: tuple[float, float] = (0.85, 1.15)  # per-episode speed factor, uniform in this range
+    speed_range: tuple[float, float] = (0.9, 1.1)  # per-episode speed factor, uniform in this range
     phase_speed_std: float = 0.08  # per-phase multiplicative speed jitter (std, log scale)
-    pause_probability: float = 0.12  # chance that a subtask phase starts with a hesitation
-    pause_steps: tuple[int, int] = (2, 6)  # length of a hesitation, uniform integer in this range
+    pause_probability: float = 0.06  # chance that a subtask phase starts with a hesitation
+    pause_steps: tuple[int, int] = (1, 4)  # length of a hesitation, uniform integer in this range
     approach_offset: float = 0.012  # std (m, per axis) of the approach waypoints' offsets
     contact_offset: float = 0.003  # std (m, per axis) of grasp and contact points' offsets (clipped at 2 std)
     angle_jitter: float = 3.0  # std (degrees) of the approach directions' jitter
@@ -625,16 +680,13 @@ class _Style:
         self.speed = float(rng.uniform(*noise.speed_range))
 
     def approach(self) -> np.ndarray:
+        """An approach waypoint's offset."""
         return self.rng.normal(0.0, self.noise.approach_offset, 3) if self.noise.approach_offset else np.zeros(3)
 
-    def contact(self, across: np.ndarray | None = None) -> np.ndarray:
-        """A grasp or contact point's offset; none along ``across`` (the axis the fingers close on, where a
-        grasp has only millimetres of clearance)."""
+    def contact(self) -> np.ndarray:
+        """A grasp or contact point's offset."""
         sd = self.noise.contact_offset
-        offset = np.clip(self.rng.normal(0.0, sd, 3), -2 * sd, 2 * sd) if sd else np.zeros(3)
-        if across is not None:
-            offset -= across * float(offset @ across)
-        return offset
+        return np.clip(self.rng.normal(0.0, sd, 3), -2 * sd, 2 * sd) if sd else np.zeros(3)
 
     def angle(self) -> float:
         """A small angle (degrees)."""
@@ -677,6 +729,13 @@ class _Ids:
         return int(self.model.joint(name).id)
 
 
+def _along_fingers(offset: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """``offset`` without its component on the axis the fingers close on (``rot``'s y axis): a grasp has only
+    millimetres to spare across the fingers, so the demonstrator's imprecision goes along them."""
+    across = rot[:, 1]
+    return offset - across * float(offset @ across)
+
+
 def _facing(direction: np.ndarray) -> np.ndarray:
     """The hand pointing horizontally along ``direction`` with its x axis up (fingers close horizontally)."""
     return _frame(direction, _UP)
@@ -717,41 +776,44 @@ def _microwave(ids: _Ids, style: _Style) -> list[_Phase]:
     def grasp(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
         _, door_rot = ctx.kin.body_pose(door)
         z = turn @ _tilted(door_rot[:, 1], pitch)
-        return ctx.kin.site_pos(handle) + np.array([0.0, 0.0, height]) + 0.005 * z + contact, _frame(z, _UP)
+        rot = _frame(z, _UP)
+        return ctx.kin.site_pos(handle) + np.array([0.0, 0.0, height]) + 0.005 * z + _along_fingers(contact, rot), rot
 
     def pre(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
         pos, rot = grasp(ctx)
-        return pos - 0.11 * rot[:, 2] + far, rot
+        return pos - 0.11 * rot[:, 2] + _along_fingers(far, rot), rot
 
     goal = style.goal(-0.85, 0.08)
     return [
         _JointMove("approach", pre, _OPEN),
         _CartesianMove("reach", _toward(grasp), _OPEN, speed=0.03),
         _Gripper("grasp", _CLOSED, 4),
-        _Drive("open", joint, door, goal, _CLOSED, rate=0.06, reached=lambda v: v < goal + 0.1, yaw_per_rad=0.7),
+        _Drive("open", joint, door, goal, _CLOSED, rate=0.07, reached=lambda v: v < goal + 0.1, yaw_per_rad=0.7),
         _Gripper("release", _OPEN, 3),
-        _CartesianMove("retreat", _retreat(0.06), _OPEN, speed=0.03, tol=0.03),
+        _CartesianMove("retreat", _retreat(0.10), _OPEN, speed=0.035, tol=0.03),
     ]
 
 
 def _kettle(ids: _Ids, style: _Style) -> list[_Phase]:
     # The handle is a horizontal bar along the kettle's x axis, 0.259 m above its base. The hand comes from the
     # robot's side, pitched slightly down, and pinches the bar from above and below (a top grasp would put the
-    # wrist into the oven's knobs at the goal burner). It lifts, carries the kettle over the top-left burner, sets
-    # it down, opens, centres the open fingers on the bar and backs out horizontally.
+    # wrist into the oven's knobs at the goal burner; hooking the bar from below folds the forearm into the
+    # robot's pedestal). The 6.4 cm bar leaves about 8 mm on each side of the open fingers, so this approach
+    # is slower, settles before the reach, and jitters its direction less. The hand lifts, carries the kettle over
+    # the top-left burner, sets it down, opens, centres the open fingers on the bar and backs out horizontally.
     kettle, handle = ids.body("kettleroot"), ids.site("kettle_site")
     _, goals, _ = _kitchen_constants()
     goal = goals["kettle"][:3] + np.array([*(0.015 * style.noise.goal_spread * style.rng.uniform(-1, 1, 2)), 0.0])
-    z = style.turn() @ _tilted(np.array([0.0, 1.0, 0.0]), 15.0 + style.angle())
+    z = _tilted(np.array([0.0, 1.0, 0.0]), 15.0 + style.angle())
     hand = _frame(z, np.array([1.0, 0.0, 0.0]))
-    contact, far = style.contact(across=hand[:, 1]), style.approach()
+    contact, far = _along_fingers(style.contact(), hand), _along_fingers(style.approach(), hand)
     lift = 0.06 + 0.01 * style.noise.goal_spread * style.rng.uniform(-1, 1)
 
     def grasp(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
         return ctx.kin.site_pos(handle) - 0.017 * z + contact, hand
 
     def pre(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-        return grasp(ctx)[0] - 0.11 * z + far, hand
+        return grasp(ctx)[0] - 0.09 * z + far, hand
 
     def carry(ctx: _Context) -> np.ndarray:
         here = ctx.kin.body_pose(kettle)[0]
@@ -764,8 +826,8 @@ def _kettle(ids: _Ids, style: _Style) -> list[_Phase]:
         return np.array([0.0, 0.0, ctx.kin.site_pos(handle)[2] - ctx.pose_cmd()[0][2]])
 
     return [
-        _JointMove("approach", pre, _OPEN, tol=0.008),
-        _CartesianMove("reach", _toward(grasp), _OPEN, speed=0.015, tol=0.006),
+        _JointMove("approach", pre, _OPEN, tol=0.006, settle=0.015),
+        _CartesianMove("reach", _toward(grasp), _OPEN, speed=0.015, tol=0.005),
         _Gripper("grasp", _CLOSED, 4),
         _CartesianMove("lift", _offset(lambda ctx: lift * _UP), _CLOSED, speed=0.025),
         _CartesianMove("carry", _offset(carry), _CLOSED, speed=0.03, tol=0.02),
@@ -786,12 +848,12 @@ def _light_switch(ids: _Ids, style: _Style) -> list[_Phase]:
         return ctx.kin.site_pos(tip) + np.array([0.045, -0.02, 0.0]) + contact, hand
 
     def pre(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-        return touch(ctx)[0] + np.array([0.02, -0.06, 0.0]) + far, hand
+        return touch(ctx)[0] + np.array([0.02, -0.10, 0.0]) + far, hand
 
     return [
         _JointMove("approach", pre, _CLOSED),
         _CartesianMove("reach", _toward(touch), _CLOSED, speed=0.03, tol=0.008),
-        _Drive("push", joint, lever, -0.72, _CLOSED, rate=0.07, reached=lambda v: v < -0.6),
+        _Drive("push", joint, lever, -0.72, _CLOSED, rate=0.1, reached=lambda v: v < -0.6),
         _CartesianMove("retreat", _offset(lambda ctx: np.array([0.02, -0.07, 0.0])), _CLOSED, speed=0.035, tol=0.03),
     ]
 
@@ -807,7 +869,7 @@ def _slide_cabinet(ids: _Ids, style: _Style) -> list[_Phase]:
         return ctx.kin.site_pos(handle) + np.array([-0.045, -0.01, 0.0]) + contact, hand
 
     def pre(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-        return touch(ctx)[0] + np.array([-0.02, -0.06, 0.0]) + far, hand
+        return touch(ctx)[0] + np.array([-0.02, -0.10, 0.0]) + far, hand
 
     return [
         _JointMove("approach", pre, _CLOSED),
@@ -823,7 +885,7 @@ def _knob(knob_body: str, knob_site: str, knob_joint: str) -> Callable[[_Ids, _S
     def build(ids: _Ids, style: _Style) -> list[_Phase]:
         knob, site, joint = ids.body(knob_body), ids.site(knob_site), ids.joint(knob_joint)
         hand = style.turn() @ _facing(np.array([0.0, 1.0, 0.0]))
-        contact, far = style.contact(), style.approach()
+        contact, far = _along_fingers(style.contact(), hand), _along_fingers(style.approach(), hand)
         goal = style.goal(-1.0, 0.1)
 
         def grasp(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
@@ -855,11 +917,12 @@ def _hinge_cabinet(ids: _Ids, style: _Style) -> list[_Phase]:
     def grasp(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
         _, door_rot = ctx.kin.body_pose(door)
         z = turn @ _tilted(door_rot[:, 1], pitch)
-        return ctx.kin.site_pos(handle) + 0.005 * z + contact, _frame(z, _UP)
+        rot = _frame(z, _UP)
+        return ctx.kin.site_pos(handle) + 0.005 * z + _along_fingers(contact, rot), rot
 
     def pre(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
         pos, rot = grasp(ctx)
-        return pos - 0.10 * rot[:, 2] + far, rot
+        return pos - 0.10 * rot[:, 2] + _along_fingers(far, rot), rot
 
     return [
         _JointMove("approach", pre, _OPEN),
@@ -907,10 +970,13 @@ class ScriptedKitchenController:
         self.noise = noise if noise is not None else HumanNoise()
         self.max_attempts = int(max_attempts)
         self._ids = _Ids(self.model)
-        # Fastest joint motion the servo keeps up with at full action: moving at v needs the position target about
-        # v * (dt / 2 + lag) ahead of the observed position, and the action reaches act_rng * dt ahead.
+        # Fastest joint motion the arm keeps up with: moving at v needs the position target about v * (dt/2 + lag)
+        # ahead of the observed position while the action reaches act_rng * dt ahead, and the actuator's force
+        # limit against the joint damping caps v at forcerange / damping.
         reach = self.act_rng[:_ARM] * self.dt
-        self._step_limit = 0.95 * reach * self.dt / (0.5 * self.dt + self.kin.servo_lag[:_ARM])
+        servo = reach * self.dt / (0.5 * self.dt + self.kin.servo_lag[:_ARM])
+        force = self.model.actuator_forcerange[:_ARM, 1] / self.model.dof_damping[:_ARM] * self.dt
+        self._step_limit = 0.9 * np.minimum(servo, force)
         self._integral_gain = 0.3
         self._integral_leak = 0.9
         self._integral_limit = 0.04
