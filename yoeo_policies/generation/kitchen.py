@@ -4,43 +4,48 @@ D4RL's kitchen data are human teleoperation demonstrations (relay-policy-learnin
 have. Here a scripted controller plays the demonstrator.
 
 The controller (:class:`ScriptedKitchenController`) reads only the env's ``observation`` vector (noisy robot and
-object joint positions) and the MuJoCo model. Every subtask is a short list of phases (approach, reach/contact,
-grasp, move the object, release, retreat) whose waypoints are end-effector poses computed from the model at the
-phase's start: the pose of the handle, kettle, switch or knob in the current (observed) state, through forward
-kinematics on a scratch ``MjData``. Poses become joint targets by inverse kinematics on the arm's site Jacobian
-(``mj_jacSite``): a global Levenberg-Marquardt solve with restarts for the approach (ranked by distance to the
-joint limits and to the current posture, then followed as a joint-space move), and damped least squares warm
-started from the previous target for the Cartesian phases. While an object moves with the hand ("drive" phases)
-the hand follows the object's own kinematics: the grasp pose is fixed in the frame of the door, switch, slide or
-knob body and the body's joint is stepped to its goal. FrankaKitchen-v1's action is a joint velocity: the env
-sets the position servo to ``last noisy qpos + 2 * action * dt``. The controller inverts that mapping for a target
-``q_des + tau * qdot_des + g(q_des) / kp + integral`` (servo lag ``tau = damping / kp``, gravity feed-forward from
-``mj_rne``, an integral term for unmodelled loads such as the held kettle). After a subtask it checks, from the
-observation, that the task's joints are inside the env's completion region and retries the subtask otherwise.
+object joint positions) and the MuJoCo model. Every subtask is a short list of phases (approach, reach or contact,
+grasp, move the object, release, retreat) whose waypoints are end-effector poses computed from the model when the
+phase starts: the pose of the handle, kettle, switch or knob in the observed state, by forward kinematics on a
+scratch ``MjData``. Poses become joint targets by inverse kinematics on the arm's site Jacobian (``mj_jacSite``):
+a global Levenberg-Marquardt solve with restarts for each approach (ranked by distance to the joint limits, joint
+travel, and for grasps the posture the following door or knob motion ends in), followed as a joint-space move that
+is checked for collisions along the way and bent through a via pose when needed; damped least squares warm started
+from the previous target for the Cartesian phases, whose clock slows down when a joint would have to move faster
+than the arm can. While an object moves with the hand ("drive" phases) the hand keeps its pose in the frame of the
+door, slide, switch or knob body while that body's joint is stepped to its goal. FrankaKitchen-v1's action is a
+joint velocity: the env sets the position servo to ``last noisy qpos + 2 * action * dt``. The controller inverts
+that mapping for a target ``q_des + lag * qdot_des + g(q_des) / kp + integral`` (servo lag ``damping / kp``,
+gravity feed-forward from ``mj_rne``, a leaky integral for unmodelled loads such as the held kettle). After each
+subtask it checks, from the observation, that the task's joints are in the env's completion region, and tries the
+subtask once more otherwise.
 
 Human-like variation (:class:`HumanNoise`, drawn per episode from the episode's own generator): a speed factor,
-per-phase timing jitter and hesitations, random offsets of the approach and contact waypoints, random object
-goals (how far a door or slide is moved), and temporally correlated (AR(1)) Gaussian noise added to the actions.
-The recorded actions are the executed ones (noisy, clipped to [-1, 1], float32).
+per-phase timing jitter and hesitations, random offsets of the approach and contact waypoints (none across the
+fingers, where a grasp has millimetres to spare), random object goals (how far a door or slide is moved, where the
+kettle is set down), and temporally correlated (AR(1)) Gaussian noise added to the actions. The recorded actions
+are the executed ones (noisy, clipped to [-1, 1], float32).
 
-Recipes (``tasks_to_complete`` = microwave, kettle, light switch, slide cabinet; ``max_episode_steps`` 280;
-reward = tasks newly completed; terminated when all four are done):
+Recipes (env ``tasks_to_complete`` = microwave, kettle, light switch, slide cabinet, ``max_episode_steps`` 280; the
+reward counts the target tasks newly completed; terminated when all four are done, truncated at 280):
 
-* ``complete`` (:func:`generate_complete`): every episode performs the four target tasks in that order and
-  terminates when the last one is done (D4RL kitchen-complete).
-* ``partial`` (:func:`generate_partial`): undirected episodes of ``tasks_per_episode`` tasks drawn from the seven
-  kitchen tasks; a fraction ``full_sequence_fraction`` performs exactly the four targets in order (so the data
-  contain complete solutions, as D4RL kitchen-partial does), the others never contain all four targets.
-* ``mixed`` (:func:`generate_mixed`): the undirected episodes only; no episode completes all four targets
-  (D4RL kitchen-mixed). D4RL's kitchen-mixed scored a different target set (microwave, kettle, bottom burner,
-  light switch); here all three datasets share the four targets the project evaluates on.
+* ``complete`` (:func:`generate_complete`): every episode performs the four targets in that order and terminates
+  when the last is done (D4RL kitchen-complete).
+* ``partial`` (:func:`generate_partial`): undirected episodes, each planning ``tasks_per_episode`` distinct tasks
+  of ``task_pool`` in random order, never all four targets; a fraction ``full_sequence_fraction`` of the episodes
+  plans the four targets in order instead, so that part of the data solves the task (D4RL kitchen-partial).
+* ``mixed`` (:func:`generate_mixed`): undirected episodes only; none completes all four targets (D4RL
+  kitchen-mixed, which D4RL scored on microwave, kettle, bottom burner and light switch; here all three datasets
+  use the four targets above).
 
-An episode is kept only if the set of tasks it completed (any of the seven, judged by the env's criterion on the
-noise-free state) is exactly the set it planned, as a demonstration set is curated; other attempts are discarded
-and the episode is redone from a new seed (counted in the statistics). Episodes that do not terminate run to the
-env's truncation (the demonstrator holds still after its last task). The last episode is cut to the size.
-Observations are the env's dict observations flattened by :class:`~yoeo_policies.data.adapters.DictFlattenAdapter`
-(keys sorted: ``achieved_goal``, ``desired_goal``, ``observation``; 81 numbers).
+Kept demonstrations are curated as a demonstration set is: one planning the targets must complete exactly them, in
+order; an undirected one must complete a prefix of its plan (it may run out of time) and nothing else (any of the
+seven tasks, by the env's test on the noise-free state). Others are discarded and the episode is redone from a new
+seed (counted in the metadata). Episodes that do not terminate run to the env's truncation (the demonstrator holds
+still after its last task). The last episode is cut to the size (neither terminal nor truncated). Observations are
+the env's dict observations flattened by :class:`~yoeo_policies.data.adapters.DictFlattenAdapter` (keys sorted:
+``achieved_goal``, ``desired_goal``, ``observation``; 81 numbers); its description is in the data's ``adapter``
+and in the metadata.
 """
 
 from __future__ import annotations
@@ -64,6 +69,7 @@ __all__ = [
     "TARGET_TASKS",
     "DemonstrationResult",
     "HumanNoise",
+    "KitchenControllerError",
     "KitchenKinematics",
     "ScriptedKitchenController",
     "generate_complete",
@@ -80,11 +86,10 @@ ENV_ID = "FrankaKitchen-v1"
 TARGET_TASKS: tuple[str, ...] = ("microwave", "kettle", "light switch", "slide cabinet")
 """The env's ``tasks_to_complete`` in every recipe, in D4RL's order."""
 
-SCRIPTED_TASKS: tuple[str, ...] = TARGET_TASKS + ("bottom burner", "top burner", "hinge cabinet")
-"""Every task the controller can perform (the seven FrankaKitchen-v1 tasks)."""
-
-_ORDER_CONSTRAINTS: tuple[tuple[str, str], ...] = (("slide cabinet", "hinge cabinet"),)
-"""``(a, b)``: in a plan holding both, ``a`` comes first (the open right hinge door covers the slide handle)."""
+SCRIPTED_TASKS: tuple[str, ...] = TARGET_TASKS + ("bottom burner", "top burner")
+"""Every task the controller performs: the four targets and the two burner knobs. FrankaKitchen-v1's seventh
+task, the hinge cabinet, is left out: swinging its door 80 degrees open at the top of the arm's workspace needs
+more than one grasp, and a single-grasp script completed it in only about two tries of three."""
 
 _ARM = 7
 _ROBOT = 9
@@ -222,9 +227,11 @@ class KitchenKinematics:
         return self._scene.qpos.copy()
 
     def site_pos(self, site: int) -> np.ndarray:
+        """World position of site ``site`` in the scene."""
         return self._scene.site_xpos[site].copy()
 
     def body_pose(self, body: int) -> tuple[np.ndarray, np.ndarray]:
+        """World position and rotation of body ``body`` in the scene."""
         return self._scene.xpos[body].copy(), self._scene.xmat[body].reshape(3, 3).copy()
 
     def body_pose_with(self, body: int, qpos_address: int, value: float) -> tuple[np.ndarray, np.ndarray]:
@@ -240,7 +247,6 @@ class KitchenKinematics:
         """End-effector site position and rotation for arm joints ``q`` (7)."""
         self._arm.qpos[:_ARM] = q
         mujoco.mj_kinematics(self.model, self._arm)
-        mujoco.mj_comPos(self.model, self._arm)
         return self._arm.site_xpos[self.site].copy(), self._arm.site_xmat[self.site].reshape(3, 3).copy()
 
     def _error(self, q: np.ndarray, pos: np.ndarray, rot: np.ndarray, w_rot: float) -> np.ndarray:
@@ -248,33 +254,40 @@ class KitchenKinematics:
         return np.concatenate([pos - p, w_rot * _rotvec(rot @ r.T)])
 
     def _jacobian(self, w_rot: float) -> np.ndarray:
+        """The weighted site Jacobian at the arm posture of the last :meth:`ee_pose` call."""
+        mujoco.mj_comPos(self.model, self._arm)
         mujoco.mj_jacSite(self.model, self._arm, self._jacp, self._jacr, self.site)
         return np.vstack([self._jacp[:, :_ARM], w_rot * self._jacr[:, :_ARM]])
 
     def track(self, q0: np.ndarray, pos: np.ndarray, rot: np.ndarray, iters: int = 15) -> np.ndarray:
-        """Damped least squares from ``q0`` toward the pose, with a null-space push away from the joint limits."""
-        w_rot, damping, avoid = 0.4, 0.03, 0.05
+        """Damped least squares from ``q0`` toward the pose; the first iteration also takes one small step away
+        from the joint limits inside the pose task's null space (once per call, so a near-singular wrist does not
+        spin along its redundant direction)."""
+        w_rot, damping, avoid = 0.4, 0.03, 0.01
         mid, half = 0.5 * (self.lower + self.upper), 0.5 * (self.upper - self.lower)
         q = np.array(q0, dtype=np.float64)
-        for _ in range(iters):
+        for k in range(iters):
             err = self._error(q, pos, rot, w_rot)
+            if np.linalg.norm(err) < 2e-4 and k:
+                break
             jac = self._jacobian(w_rot)
             jjt = jac @ jac.T + damping**2 * np.eye(6)
             step = jac.T @ np.linalg.solve(jjt, err)
-            push = -avoid * ((q - mid) / half) ** 3
-            step += push - jac.T @ np.linalg.solve(jjt, jac @ push)
+            if k == 0:
+                push = -avoid * ((q - mid) / half) ** 3
+                step += push - jac.T @ np.linalg.solve(jjt, jac @ push)
             biggest = np.abs(step).max()
             if biggest > 0.25:
                 step *= 0.25 / biggest
             q = np.clip(q + step, self.lower, self.upper)
-            if np.linalg.norm(err) < 2e-4:
-                break
         return q
 
-    def solve(self, pos: np.ndarray, rot: np.ndarray, current: np.ndarray,
-              restarts: int = 16) -> tuple[np.ndarray, float]:
-        """Global inverse kinematics: Levenberg-Marquardt from ``current`` and from ``restarts`` fixed random
-        postures. Among the converged solutions the one that keeps away from the joint limits and moves least wins.
+    def solve(self, pos: np.ndarray, rot: np.ndarray, current: np.ndarray, restarts: int = 8,
+              anchor: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """Global inverse kinematics: Levenberg-Marquardt from ``current`` (and ``anchor``) and from ``restarts``
+        fixed random postures. Among the converged solutions the one that keeps away from the joint limits and
+        moves least wins: least from ``current``, plus least to ``anchor`` when given (the posture a following
+        motion ends in, so that the grasp posture suits the whole motion).
 
         Returns:
             the joints and their cost (0 for a solution far from the limits that does not move).
@@ -285,14 +298,16 @@ class KitchenKinematics:
         w_rot = 0.3
         rng = np.random.default_rng(0)  # fixed restarts: the plan is a function of the state only
         starts = [np.asarray(current, dtype=np.float64)]
+        if anchor is not None:
+            starts.append(np.asarray(anchor, dtype=np.float64))
         starts += [rng.uniform(self.lower, self.upper) for _ in range(restarts)]
         best, best_cost, best_err = None, np.inf, np.inf
         for start in starts:
             q = np.clip(start, self.lower, self.upper)
             err = self._error(q, pos, rot, w_rot)
             lam = 1e-2
-            for _ in range(150):
-                if np.linalg.norm(err) < 1e-5:
+            for _ in range(100):
+                if np.linalg.norm(err) < 1e-5 or lam > 1e4:
                     break
                 jac = self._jacobian(w_rot)
                 trial = np.clip(q + np.linalg.solve(jac.T @ jac + lam * np.eye(_ARM), jac.T @ err),
@@ -306,9 +321,13 @@ class KitchenKinematics:
             residual = float(np.linalg.norm(err))
             margin = float(np.min(np.minimum(q - self.lower, self.upper - q) / (self.upper - self.lower)))
             travel = float(np.abs(q - starts[0]).max())
+            if anchor is not None:
+                travel += float(np.abs(q - anchor).max())
             cost = (residual if residual > 1e-3 else 0.0) * 100 + max(0.0, 0.15 - margin) + 0.3 * travel
             if cost < best_cost:
                 best, best_cost, best_err = q, cost, residual
+            if best_cost < 0.1:  # converged, clear of the limits, a short move: restarts will not do better
+                break
         if best is None or best_err > 5e-3:
             raise KitchenControllerError(
                 f"no inverse-kinematics solution for the end-effector pose at {np.round(pos, 3).tolist()} "
@@ -418,9 +437,9 @@ class _JointMove(_Phase):
     rush = 1.3  # free-space moves are planned past the arm's speed: it then runs at full force (time-optimal)
 
     def __init__(self, name: str, pose: PoseFn, gripper: float, tol: float = 0.02, settle: float = 0.03,
-                 patience: int = 25) -> None:
+                 patience: int = 25, then: PoseFn | None = None) -> None:
         self.name, self.pose, self.gripper, self.tol, self.patience = name, pose, gripper, tol, patience
-        self.settle = settle
+        self.settle, self.then = settle, then
 
     def _clear(self, ctx: _Context, q_from: np.ndarray, q_to: np.ndarray) -> bool:
         return not any(ctx.kin.collides(q_from + s * (q_to - q_from), self.gripper)
@@ -448,11 +467,20 @@ class _JointMove(_Phase):
     def start(self, ctx: _Context) -> None:
         self.goal_pos, goal_rot = self.pose(ctx)
         q0 = ctx.q_cmd.copy()
-        flipped = goal_rot @ np.diag([-1.0, -1.0, 1.0])
+        flip = np.diag([-1.0, -1.0, 1.0])
         solutions = []
-        for rot in (goal_rot, flipped):
+        for flipped in (False, True):
+            rot = goal_rot @ flip if flipped else goal_rot
+            anchor = None
+            if self.then is not None:
+                # the posture the following motion (opening a door, turning a knob) ends in, for this flip
+                end_pos, end_rot = self.then(ctx)
+                try:
+                    anchor, _ = ctx.kin.solve(end_pos, end_rot @ flip if flipped else end_rot, q0, restarts=4)
+                except KitchenControllerError:
+                    continue
             try:
-                solutions.append(ctx.kin.solve(self.goal_pos, rot, q0))
+                solutions.append(ctx.kin.solve(self.goal_pos, rot, q0, anchor=anchor))
             except KitchenControllerError:
                 continue
         if not solutions:
@@ -579,9 +607,11 @@ class _Drive(_TimedPath):
     """
 
     def __init__(self, name: str, joint: int, body: int, goal: float, gripper: float, rate: float,
-                 reached: Callable[[float], bool], yaw_per_rad: float = 0.0, patience: int = 15) -> None:
+                 reached: Callable[[float], bool], yaw_per_rad: float = 0.0, turn_hand: bool = True,
+                 patience: int = 15) -> None:
         self.name, self.joint, self.body, self.goal, self.gripper = name, joint, body, goal, gripper
         self.rate, self.reached, self.yaw_per_rad, self.patience = rate, reached, yaw_per_rad, patience
+        self.turn_hand = turn_hand
 
     def start(self, ctx: _Context) -> None:
         super().start(ctx)
@@ -592,12 +622,15 @@ class _Drive(_TimedPath):
         hand_pos, hand_rot = ctx.pose_cmd()
         self.local_pos = body_rot.T @ (hand_pos - body_pos)
         self.local_rot = body_rot.T @ hand_rot
+        self.hand_rot = hand_rot
         self.duration = max(1, math.ceil(_PEAK * abs(self.goal - self.value0) / self.rate / ctx.speed))
         self.waited = 0
 
     def pose_at(self, ctx: _Context, s: float) -> tuple[np.ndarray, np.ndarray]:
         value = self.value0 + s * (self.goal - self.value0)
         body_pos, body_rot = ctx.kin.body_pose_with(self.body, self.address, value)
+        if not self.turn_hand:  # a push: the contact point rides with the part, the hand keeps its orientation
+            return body_pos + body_rot @ self.local_pos, self.hand_rot
         turn = _rotation(_UP * self.yaw_per_rad * abs(value - self.value0))
         return body_pos + body_rot @ self.local_pos, turn @ body_rot @ self.local_rot
 
@@ -736,6 +769,20 @@ def _along_fingers(offset: np.ndarray, rot: np.ndarray) -> np.ndarray:
     return offset - across * float(offset @ across)
 
 
+def _carried(pose: PoseFn, body: int, joint: int, value: float, yaw_per_rad: float = 0.0) -> PoseFn:
+    """``pose`` moved with ``body`` as its joint goes from the observed value to ``value`` (the hand's pose at the
+    end of a :class:`_Drive` that starts at ``pose``)."""
+    def end(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
+        pos, rot = pose(ctx)
+        address = int(ctx.kin.model.jnt_qposadr[joint])
+        now = float(ctx.kin.qpos[address])
+        body_pos, body_rot = ctx.kin.body_pose(body)
+        end_pos, end_rot = ctx.kin.body_pose_with(body, address, value)
+        turn = _rotation(_UP * yaw_per_rad * abs(value - now))
+        return end_pos + end_rot @ body_rot.T @ (pos - body_pos), turn @ end_rot @ body_rot.T @ rot
+    return end
+
+
 def _facing(direction: np.ndarray) -> np.ndarray:
     """The hand pointing horizontally along ``direction`` with its x axis up (fingers close horizontally)."""
     return _frame(direction, _UP)
@@ -768,7 +815,7 @@ def _microwave(ids: _Ids, style: _Style) -> list[_Phase]:
     # The handle is a vertical bar 0.108 m in front of the door; the hand grasps its upper part pitched down, its
     # approach along the door's inward normal, fingers across the bar. Opening swings the handle toward the robot.
     door, handle, joint = ids.body("microdoorroot"), ids.site("microhandle_site"), ids.joint("microwave")
-    height = 0.09 + float(np.clip(style.rng.normal(0.0, 0.015), -0.03, 0.03)) * (style.noise.contact_offset > 0)
+    height = 0.09 + float(np.clip(style.rng.normal(0.0, 5 * style.noise.contact_offset), -0.03, 0.03))
     pitch = 25.0 + style.angle()
     contact, far = style.contact(), style.approach()
     turn = style.turn()
@@ -783,9 +830,9 @@ def _microwave(ids: _Ids, style: _Style) -> list[_Phase]:
         pos, rot = grasp(ctx)
         return pos - 0.11 * rot[:, 2] + _along_fingers(far, rot), rot
 
-    goal = style.goal(-0.85, 0.08)
+    goal = style.goal(-0.78, 0.08)
     return [
-        _JointMove("approach", pre, _OPEN),
+        _JointMove("approach", pre, _OPEN, then=_carried(grasp, door, joint, goal, yaw_per_rad=0.7)),
         _CartesianMove("reach", _toward(grasp), _OPEN, speed=0.03),
         _Gripper("grasp", _CLOSED, 4),
         _Drive("open", joint, door, goal, _CLOSED, rate=0.07, reached=lambda v: v < goal + 0.1, yaw_per_rad=0.7),
@@ -853,8 +900,8 @@ def _light_switch(ids: _Ids, style: _Style) -> list[_Phase]:
     return [
         _JointMove("approach", pre, _CLOSED),
         _CartesianMove("reach", _toward(touch), _CLOSED, speed=0.03, tol=0.008),
-        _Drive("push", joint, lever, -0.72, _CLOSED, rate=0.1, reached=lambda v: v < -0.6),
-        _CartesianMove("retreat", _offset(lambda ctx: np.array([0.02, -0.07, 0.0])), _CLOSED, speed=0.035, tol=0.03),
+        _Drive("push", joint, lever, -0.72, _CLOSED, rate=0.1, reached=lambda v: v < -0.6, turn_hand=False),
+        _CartesianMove("retreat", _offset(lambda ctx: np.array([0.02, -0.07, 0.0])), _CLOSED, speed=0.035, tol=0.04),
     ]
 
 
@@ -874,7 +921,8 @@ def _slide_cabinet(ids: _Ids, style: _Style) -> list[_Phase]:
     return [
         _JointMove("approach", pre, _CLOSED),
         _CartesianMove("reach", _toward(touch), _CLOSED, speed=0.03, tol=0.008),
-        _Drive("push", joint, door, goal + 0.03, _CLOSED, rate=0.035, reached=lambda v: v > goal - 0.05),
+        _Drive("push", joint, door, goal + 0.03, _CLOSED, rate=0.035, reached=lambda v: v > goal - 0.05,
+               turn_hand=False),
         _CartesianMove("retreat", _offset(lambda ctx: np.array([-0.02, -0.07, 0.0])), _CLOSED, speed=0.035, tol=0.03),
     ]
 
@@ -895,7 +943,7 @@ def _knob(knob_body: str, knob_site: str, knob_joint: str) -> Callable[[_Ids, _S
             return grasp(ctx)[0] + np.array([0.0, -0.08, 0.0]) + far, hand
 
         return [
-            _JointMove("approach", pre, _OPEN),
+            _JointMove("approach", pre, _OPEN, then=_carried(grasp, knob, joint, goal)),
             _CartesianMove("reach", _toward(grasp), _OPEN, speed=0.02, tol=0.008),
             _Gripper("grasp", _CLOSED, 4),
             _Drive("turn", joint, knob, goal, _CLOSED, rate=0.06, reached=lambda v: v < goal + 0.15),
@@ -905,35 +953,6 @@ def _knob(knob_body: str, knob_site: str, knob_joint: str) -> Callable[[_Ids, _S
     return build
 
 
-def _hinge_cabinet(ids: _Ids, style: _Style) -> list[_Phase]:
-    # The right door of the upper hinge cabinet; its handle is a vertical bar like the microwave's. Opening swings
-    # it toward the robot about a vertical hinge on its right.
-    door, handle, joint = ids.body("hingerightdoor"), ids.site("hinge_site2"), ids.joint("right_hinge_cabinet")
-    pitch = 20.0 + style.angle()
-    contact, far = style.contact(), style.approach()
-    turn = style.turn()
-    goal = style.goal(1.4, 0.08)
-
-    def grasp(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-        _, door_rot = ctx.kin.body_pose(door)
-        z = turn @ _tilted(door_rot[:, 1], pitch)
-        rot = _frame(z, _UP)
-        return ctx.kin.site_pos(handle) + 0.005 * z + _along_fingers(contact, rot), rot
-
-    def pre(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-        pos, rot = grasp(ctx)
-        return pos - 0.10 * rot[:, 2] + _along_fingers(far, rot), rot
-
-    return [
-        _JointMove("approach", pre, _OPEN),
-        _CartesianMove("reach", _toward(grasp), _OPEN, speed=0.02),
-        _Gripper("grasp", _CLOSED, 4),
-        _Drive("open", joint, door, goal, _CLOSED, rate=0.05, reached=lambda v: v > goal - 0.1, yaw_per_rad=-0.5),
-        _Gripper("release", _OPEN, 3),
-        _CartesianMove("retreat", _retreat(0.08), _OPEN, speed=0.03, tol=0.03),
-    ]
-
-
 _SUBTASKS: dict[str, Callable[[_Ids, _Style], list[_Phase]]] = {
     "microwave": _microwave,
     "kettle": _kettle,
@@ -941,7 +960,6 @@ _SUBTASKS: dict[str, Callable[[_Ids, _Style], list[_Phase]]] = {
     "slide cabinet": _slide_cabinet,
     "bottom burner": _knob("knob 2", "knob2_site", "knob_Joint_2"),
     "top burner": _knob("knob 4", "knob4_site", "knob_Joint_4"),
-    "hinge cabinet": _hinge_cabinet,
 }
 
 
@@ -976,7 +994,7 @@ class ScriptedKitchenController:
         reach = self.act_rng[:_ARM] * self.dt
         servo = reach * self.dt / (0.5 * self.dt + self.kin.servo_lag[:_ARM])
         force = self.model.actuator_forcerange[:_ARM, 1] / self.model.dof_damping[:_ARM] * self.dt
-        self._step_limit = 0.9 * np.minimum(servo, force)
+        self._step_limit = np.minimum(servo, force)
         self._integral_gain = 0.3
         self._integral_leak = 0.9
         self._integral_limit = 0.04
@@ -1017,6 +1035,11 @@ class ScriptedKitchenController:
         """Tasks the controller stopped trying (not completed after ``max_attempts``)."""
         return list(self._given_up)
 
+    @property
+    def planning_failures(self) -> list[str]:
+        """Phases that could not be planned (no inverse-kinematics solution), each ending its attempt."""
+        return list(self._planning_failures)
+
     # ---- episode ------------------------------------------------------------------------------------
 
     def _qpos(self, observation: np.ndarray) -> np.ndarray:
@@ -1043,10 +1066,8 @@ class ScriptedKitchenController:
         self._gripper = float(np.mean(qpos[_ARM:_ROBOT]))
         self._attempts = {t: 0 for t in self._tasks}
         self._given_up: list[str] = []
+        self._planning_failures: list[str] = []
         self._task = -1
-        self._phases: list[_Phase] = []
-        self._k = 0
-        self._t = 0
         self._next_task(advance=True)
 
     def _build(self, task: str) -> list[_Phase]:
@@ -1058,36 +1079,47 @@ class ScriptedKitchenController:
             phases.append(phase)
         return phases
 
-    def _next_task(self, advance: bool) -> None:
-        """Go to the next task (``advance``) or try the current one again."""
-        if advance:
-            self._task += 1
-        if self.finished:
-            self._phases, self._k, self._t = [_Hold("rest", None, None)], 0, 0
-            self._phases[0].start(self._ctx)
-            return
-        task = self._tasks[self._task]
-        self._attempts[task] += 1
-        self._phases, self._k, self._t = self._build(task), 0, 0
+    def _start(self, k: int) -> bool:
+        """Begin phase ``k`` of the current attempt; False when it cannot be planned from this state."""
+        self._k, self._t = k, 0
         self._ctx.speed = self._style.speed * self._style.phase_speed()
-        self._phases[0].start(self._ctx)
+        try:
+            self._phases[k].start(self._ctx)
+        except KitchenControllerError as exc:
+            self._planning_failures.append(f"{self.current_task}: {exc}")
+            return False
+        return True
+
+    def _next_task(self, advance: bool) -> None:
+        """Go to the next task (``advance``) or try the current one again; a rest phase after the last."""
+        while True:
+            if advance:
+                self._task += 1
+            if self.finished:
+                self._phases = [_Hold("rest", None, None)]
+                self._start(0)
+                return
+            task = self._tasks[self._task]
+            self._attempts[task] += 1
+            self._phases = self._build(task)
+            if self._start(0):
+                return
+            advance = self._end_attempt(task)
+
+    def _end_attempt(self, task: str) -> bool:
+        """After an attempt: True to go on to the next task (done, or out of attempts), False to try again."""
+        if task_completed(task, self.kin.qpos):
+            return True
+        if self._attempts[task] < self.max_attempts:
+            return False
+        self._given_up.append(task)
+        return True
 
     def _advance(self) -> None:
         while self._t > 0 and self._phases[self._k].done(self._ctx, self._t - 1):
-            self._k += 1
-            self._t = 0
-            if self._k < len(self._phases):
-                self._ctx.speed = self._style.speed * self._style.phase_speed()
-                self._phases[self._k].start(self._ctx)
+            if self._k + 1 < len(self._phases) and self._start(self._k + 1):
                 continue
-            task = self._tasks[self._task]
-            if task_completed(task, self.kin.qpos):
-                self._next_task(advance=True)
-            elif self._attempts[task] < self.max_attempts:
-                self._next_task(advance=False)
-            else:
-                self._given_up.append(task)
-                self._next_task(advance=True)
+            self._next_task(advance=self._end_attempt(self._tasks[self._task]))
 
     def act(self, observation: np.ndarray) -> np.ndarray:
         """The action (9, float64 in [-1, 1]) for the env's ``observation`` vector."""
@@ -1113,14 +1145,343 @@ class ScriptedKitchenController:
         still = (np.abs(velocity) * self.dt < self._integral_band) & (np.abs(error) < 0.05)
         self._integral = np.clip(self._integral_leak * self._integral + self._integral_gain * error * still,
                                  -self._integral_limit, self._integral_limit)
-        bias = self.kin.gravity(q_cmd, qpos[_ARM:_ROBOT]) / self.kin.kp
-        target = np.concatenate([q_cmd + self.kin.servo_lag[:_ARM] * velocity + self._integral,
-                                 np.full(2, self._gripper)]) + bias
-        action = ((target - obs[:_ROBOT]) / self.dt - self.act_mid) / self.act_rng
-        noise = self.noise
-        if noise.action_std:
-            rho = noise.action_correlation
-            self._action_noise = rho * self._action_noise + math.sqrt(1 - rho * rho) * noise.action_std * \
-                self._style.rng.standard_normal(_ROBOT)
+        bias = self.kin.gravity(q_cmd, qpos[_ARM:_ROBOT])[:_ARM] / self.kin.kp[:_ARM]
+        target = q_cmd + self.kin.servo_lag[:_ARM] * velocity + self._integral + bias
+        arm = ((target - obs[:_ARM]) / self.dt - self.act_mid[:_ARM]) / self.act_rng[:_ARM]
+        # the fingers are driven like a gripper button: full speed open or closed (the env clips their target)
+        fingers = np.full(2, 1.0 if self._gripper > 0.5 * (_OPEN + _CLOSED) else -1.0)
+        action = np.concatenate([arm, fingers])
+        if self.noise.action_std:
+            rho = self.noise.action_correlation
+            shock = self.noise.action_std * self._style.rng.standard_normal(_ROBOT)
+            self._action_noise = rho * self._action_noise + math.sqrt(1 - rho * rho) * shock
             action = action + self._action_noise
         return np.clip(action, -1.0, 1.0)
+
+
+# --------------------------------------------------------------------------------------------------- rollouts
+
+
+@dataclass(frozen=True)
+class DemonstrationResult:
+    """One recorded episode and what happened in it.
+
+    Attributes:
+        episode: the transitions (flattened dict observations, executed actions, the env's rewards and flags).
+        plan: the tasks the demonstrator set out to do, in order.
+        completed: every task (of the seven) whose joints reached the env's completion region, in the order
+            they got there (judged on the noise-free state, the env's own test).
+        env_completions: the env's ``episode_task_completions`` at the end (target tasks only).
+        step_completions: per step, the env's ``step_task_completions`` (what each reward counted).
+        given_up: tasks the controller stopped trying.
+        planning_failures: phases the controller could not plan.
+    """
+
+    episode: Episode
+    plan: tuple[str, ...]
+    completed: tuple[str, ...]
+    env_completions: tuple[str, ...]
+    step_completions: tuple[tuple[str, ...], ...]
+    given_up: tuple[str, ...]
+    planning_failures: tuple[str, ...]
+
+    @property
+    def performed_plan(self) -> bool:
+        """Every planned task, and nothing else, was completed, in the planned order."""
+        return self.completed == self.plan
+
+    @property
+    def performed_prefix(self) -> bool:
+        """The completed tasks are the plan's first tasks, in order, and at least one (the episode ran out of time
+        or was cut by the dataset size before the rest)."""
+        return 0 < len(self.completed) <= len(self.plan) and self.completed == self.plan[: len(self.completed)]
+
+
+def record_demonstration(
+    env: Any,
+    controller: ScriptedKitchenController,
+    adapter: DictFlattenAdapter,
+    plan: Sequence[str],
+    *,
+    reset_seed: int,
+    rng: np.random.Generator,
+    max_steps: int | None = None,
+) -> DemonstrationResult:
+    """Run one episode of ``plan`` with the scripted controller and record it.
+
+    The env is reset with ``reset_seed`` (its observation-noise stream); ``rng`` drives the demonstrator's
+    variation. The episode ends when the env terminates or truncates, or after ``max_steps`` (then it is
+    neither terminal nor truncated: a cut by the dataset size).
+    """
+    from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_INDICES
+
+    obs, _ = env.reset(seed=int(reset_seed))
+    controller.reset(obs["observation"], plan, rng)
+    data = env.unwrapped.data
+    observations = [adapter(obs)]
+    actions, rewards, step_completions, completed = [], [], [], []
+    terminated = truncated = False
+    info: dict[str, Any] = {}
+    limit = np.inf if max_steps is None else int(max_steps)
+    while not (terminated or truncated) and len(actions) < limit:
+        action = controller.act(obs["observation"]).astype(np.float32)
+        obs, reward, terminated, truncated, info = env.step(action)
+        observations.append(adapter(obs))
+        actions.append(action)
+        rewards.append(float(reward))
+        step_completions.append(tuple(info.get("step_task_completions", ())))
+        for task in OBS_ELEMENT_INDICES:
+            if task not in completed and task_completed(task, data.qpos):
+                completed.append(task)
+    steps = len(actions)
+    flags = np.zeros(steps, dtype=bool)
+    term, trunc = flags.copy(), flags.copy()
+    term[-1], trunc[-1] = bool(terminated), bool(truncated)
+    episode = Episode(
+        observations=np.asarray(observations, dtype=np.float32),
+        actions=np.asarray(actions, dtype=np.float32),
+        rewards=np.asarray(rewards, dtype=np.float64),
+        terminations=term,
+        truncations=trunc,
+    )
+    return DemonstrationResult(
+        episode=episode,
+        plan=tuple(plan),
+        completed=tuple(completed),
+        env_completions=tuple(info.get("episode_task_completions", ())),
+        step_completions=tuple(step_completions),
+        given_up=tuple(controller.given_up),
+        planning_failures=tuple(controller.planning_failures),
+    )
+
+
+def sample_task_plans(
+    kind: str,
+    count: int,
+    rng: np.random.Generator,
+    *,
+    targets: Sequence[str] = TARGET_TASKS,
+    pool: Sequence[str] = SCRIPTED_TASKS,
+    tasks_per_episode: int = 4,
+    full_sequence_fraction: float = 0.0,
+) -> list[tuple[str, ...]]:
+    """Task plans for ``count`` episodes of a recipe.
+
+    ``"complete"``: every plan is ``targets`` in order. ``"undirected"``: ``tasks_per_episode`` distinct tasks of
+    ``pool`` in random order, never all of ``targets`` (each such sequence equally likely); with
+    ``full_sequence_fraction`` > 0 that fraction of the plans (drawn per episode) is ``targets`` in order instead.
+
+    Raises:
+        ValueError: an unknown kind, unknown tasks, or a pool too small for the plan length.
+    """
+    targets = tuple(_check_tasks(targets, "targets"))
+    pool = tuple(_check_tasks(pool, "task pool"))
+    if kind == "complete":
+        return [targets] * int(count)
+    if kind != "undirected":
+        raise ValueError(f"unknown plan kind {kind!r}; known: 'complete', 'undirected'")
+    if not 1 <= tasks_per_episode <= len(pool):
+        raise ValueError(f"tasks_per_episode must be in [1, {len(pool)}] (the pool {list(pool)}), "
+                         f"got {tasks_per_episode}")
+    if not 0.0 <= full_sequence_fraction <= 1.0:
+        raise ValueError(f"full_sequence_fraction must be in [0, 1], got {full_sequence_fraction}")
+    if set(targets) <= set(pool) and tasks_per_episode == len(pool):
+        raise ValueError(f"every {tasks_per_episode}-task plan from {list(pool)} contains all the targets")
+    plans = []
+    for _ in range(int(count)):
+        if full_sequence_fraction and rng.random() < full_sequence_fraction:
+            plans.append(targets)
+            continue
+        while True:
+            plan = tuple(str(t) for t in rng.permutation(np.array(pool, dtype=object))[:tasks_per_episode])
+            if not set(targets) <= set(plan):
+                plans.append(plan)
+                break
+    return plans
+
+
+# --------------------------------------------------------------------------------------------------- recipes
+
+
+@dataclass(frozen=True)
+class _RecipeParams:
+    """The manifest's ``params`` of a kitchen recipe (see :func:`_params` for the keys)."""
+
+    tasks_to_complete: tuple[str, ...]
+    max_episode_steps: int
+    noise: HumanNoise
+    max_attempts: int
+    tasks_per_episode: int
+    full_sequence_fraction: float
+    task_pool: tuple[str, ...]
+    max_discard_fraction: float
+
+
+_PARAM_KEYS = {
+    "tasks_to_complete", "max_episode_steps", "noise", "max_attempts_per_task", "tasks_per_episode",
+    "full_sequence_fraction", "task_pool", "max_discard_fraction",
+}
+
+
+def _params(manifest: DatasetManifest, kind: str) -> _RecipeParams:
+    params = dict(manifest.params)
+    unknown = sorted(set(params) - _PARAM_KEYS)
+    if unknown:
+        raise ValueError(f"{manifest.dataset_id}: unknown kitchen recipe parameter(s) {unknown}; "
+                         f"known: {sorted(_PARAM_KEYS)}")
+    if manifest.env_id != ENV_ID:
+        raise ValueError(f"{manifest.dataset_id}: the kitchen recipes make {ENV_ID} data, the manifest says "
+                         f"{manifest.env_id}")
+    targets = tuple(_check_tasks(params.get("tasks_to_complete", TARGET_TASKS), "tasks_to_complete"))
+    pool = tuple(_check_tasks(params.get("task_pool", SCRIPTED_TASKS), "task_pool"))
+    steps = int(params.get("max_episode_steps", 280))
+    if steps < 1:
+        raise ValueError(f"{manifest.dataset_id}: max_episode_steps must be >= 1, got {steps}")
+    attempts = int(params.get("max_attempts_per_task", 2))
+    if attempts < 1:
+        raise ValueError(f"{manifest.dataset_id}: max_attempts_per_task must be >= 1, got {attempts}")
+    fraction = float(params.get("full_sequence_fraction", 0.0))
+    if kind != "partial" and "full_sequence_fraction" in params:
+        raise ValueError(f"{manifest.dataset_id}: full_sequence_fraction belongs to the partial recipe only")
+    discard = float(params.get("max_discard_fraction", 0.5))
+    if not 0.0 <= discard <= 1.0:
+        raise ValueError(f"{manifest.dataset_id}: max_discard_fraction must be in [0, 1], got {discard}")
+    return _RecipeParams(
+        tasks_to_complete=targets,
+        max_episode_steps=steps,
+        noise=HumanNoise.from_dict(params.get("noise")),
+        max_attempts=attempts,
+        tasks_per_episode=int(params.get("tasks_per_episode", 4)),
+        full_sequence_fraction=fraction,
+        task_pool=pool,
+        max_discard_fraction=discard,
+    )
+
+
+def _episode_seed(seed: int, episode: int, attempt: int, stream: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence([int(seed), int(episode), int(attempt), int(stream)])
+
+
+def _generate(manifest: DatasetManifest, kind: str, size: int | None, seed: int, progress: bool) -> EpisodeDataset:
+    params = _params(manifest, kind)
+    size = int(manifest.target_transitions if size is None else size)  # type: ignore[arg-type]
+    if size < 1:
+        raise ValueError(f"size must be >= 1, got {size}")
+    env = make_kitchen_env(params.tasks_to_complete, params.max_episode_steps)
+    adapter = DictFlattenAdapter.from_space(env.observation_space)
+    controller = ScriptedKitchenController(env, params.noise, max_attempts=params.max_attempts)
+    episodes: list[Episode] = []
+    records: list[dict[str, Any]] = []
+    discarded: dict[str, int] = {}
+    attempts_made = 0
+    total = 0
+    bar = tqdm(total=size, unit="step", desc=f"kitchen {kind}", disable=not progress, dynamic_ncols=True)
+    try:
+        while total < size:
+            index = len(episodes)
+            plan_rng = np.random.default_rng(_episode_seed(seed, index, 0, 2))
+            if kind == "complete":
+                plan = params.tasks_to_complete
+            else:
+                fraction = params.full_sequence_fraction if kind == "partial" else 0.0
+                plan = sample_task_plans("undirected", 1, plan_rng, targets=params.tasks_to_complete,
+                                         pool=params.task_pool, tasks_per_episode=params.tasks_per_episode,
+                                         full_sequence_fraction=fraction)[0]
+            attempt = 0
+            while True:
+                attempts_made += 1
+                reset_seed = int(_episode_seed(seed, index, attempt, 0).generate_state(1)[0])
+                rng = np.random.default_rng(_episode_seed(seed, index, attempt, 1))
+                result = record_demonstration(env, controller, adapter, plan, reset_seed=reset_seed, rng=rng,
+                                              max_steps=size - total)
+                cut = not (result.episode.terminal or bool(result.episode.truncations[-1]))
+                directed = plan == params.tasks_to_complete
+                reason = _rejection(result, directed=directed, cut=cut)
+                if reason is None:
+                    break
+                discarded[reason] = discarded.get(reason, 0) + 1
+                attempt += 1
+                if sum(discarded.values()) > params.max_discard_fraction * attempts_made + 10:
+                    raise RuntimeError(
+                        f"{manifest.dataset_id}: {sum(discarded.values())} of {attempts_made} demonstrations were "
+                        f"discarded ({discarded}); the scripted controller is failing these tasks"
+                    )
+            episodes.append(result.episode)
+            total += len(result.episode)
+            bar.update(len(result.episode))
+            records.append({"plan": list(plan), "completed": list(result.completed), "steps": len(result.episode),
+                            "return": float(result.episode.rewards.sum()), "attempt": attempt})
+    finally:
+        bar.close()
+        env.close()
+    metadata = {
+        "recipe": f"kitchen.{kind}",
+        "env_kwargs": {"tasks_to_complete": list(params.tasks_to_complete),
+                       "max_episode_steps": params.max_episode_steps},
+        "observation_adapter": adapter.to_json(),
+        "controller": "yoeo_policies.generation.kitchen.ScriptedKitchenController",
+        "noise": params.noise.to_dict(),
+        "max_attempts_per_task": params.max_attempts,
+        "demonstrations_recorded": attempts_made,
+        "demonstrations_discarded": discarded,
+        **_summary(records, params.tasks_to_complete),
+    }
+    return EpisodeDataset(episodes, env_id=ENV_ID, dataset_id=manifest.dataset_id, adapter=adapter.to_json(),
+                          metadata=metadata)
+
+
+def _rejection(result: DemonstrationResult, *, directed: bool, cut: bool) -> str | None:
+    """Why a demonstration is not kept (``None``: kept). Directed ones (the targets in order) must do their whole
+    plan; undirected ones a prefix of it; any may be cut short by the dataset size."""
+    if cut:
+        return None if not result.completed or result.performed_prefix else "completed tasks off the plan"
+    if directed:
+        return None if result.performed_plan else "targets not all completed in order"
+    if not result.completed:
+        return "no task completed"
+    return None if result.performed_prefix else "completed tasks off the plan"
+
+
+def _summary(records: list[dict[str, Any]], targets: Sequence[str]) -> dict[str, Any]:
+    """Mixture statistics: how often each completed-task sequence and each task occurs."""
+    sequences: dict[str, int] = {}
+    tasks: dict[str, int] = {}
+    full = 0
+    for record in records:
+        key = " > ".join(record["completed"]) or "(none)"
+        sequences[key] = sequences.get(key, 0) + 1
+        for task in record["completed"]:
+            tasks[task] = tasks.get(task, 0) + 1
+        full += set(targets) <= set(record["completed"])
+    steps = np.array([r["steps"] for r in records])
+    return {
+        "episodes_completing_all_targets": full,
+        "task_completions": dict(sorted(tasks.items())),
+        "completed_sequences": dict(sorted(sequences.items(), key=lambda kv: -kv[1])),
+        "episode_steps": {"mean": float(steps.mean()), "min": int(steps.min()), "max": int(steps.max())},
+        "retried_episodes": sum(r["attempt"] > 0 for r in records),
+    }
+
+
+def generate_complete(
+    manifest: DatasetManifest, *, size: int | None, seed: int, device: str, progress: bool, work_dir: Path
+) -> EpisodeDataset:
+    """``complete``: the four targets in order in every episode, terminated when the last is done (D4RL
+    kitchen-complete). The controller runs on the CPU; ``device`` and ``work_dir`` are unused."""
+    return _generate(manifest, "complete", size, seed, progress)
+
+
+def generate_partial(
+    manifest: DatasetManifest, *, size: int | None, seed: int, device: str, progress: bool, work_dir: Path
+) -> EpisodeDataset:
+    """``partial``: undirected episodes with a fraction (``full_sequence_fraction``) that performs the four
+    targets in order (D4RL kitchen-partial). ``device`` and ``work_dir`` are unused."""
+    return _generate(manifest, "partial", size, seed, progress)
+
+
+def generate_mixed(
+    manifest: DatasetManifest, *, size: int | None, seed: int, device: str, progress: bool, work_dir: Path
+) -> EpisodeDataset:
+    """``mixed``: undirected episodes only, none completing all four targets (D4RL kitchen-mixed). ``device``
+    and ``work_dir`` are unused."""
+    return _generate(manifest, "mixed", size, seed, progress)

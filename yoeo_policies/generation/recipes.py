@@ -80,6 +80,9 @@ RECIPES: dict[str, str | Recipe] = {
     "locomotion.medium-replay": f"{_LOCOMOTION}:generate_medium_replay",
     "locomotion.expert": f"{_LOCOMOTION}:generate_expert",
     "locomotion.medium-expert": f"{_LOCOMOTION}:generate_medium_expert",
+    "kitchen.complete": "yoeo_policies.generation.kitchen:generate_complete",
+    "kitchen.partial": "yoeo_policies.generation.kitchen:generate_partial",
+    "kitchen.mixed": "yoeo_policies.generation.kitchen:generate_mixed",
 }
 """Recipe name -> ``"module:function"`` (or the callable itself)."""
 
