@@ -247,7 +247,7 @@ def generate_dataset(
         data.episodes,
         env_id=manifest.env_id,
         dataset_id=minari_id,
-        adapter=IdentityAdapter(data.obs_dim).to_json(),
+        adapter=dict(data.adapter) if data.adapter else IdentityAdapter(data.obs_dim).to_json(),
         ref_min_score=None if reference is None else reference.min_return,
         ref_max_score=None if reference is None else reference.max_return,
         metadata={},
