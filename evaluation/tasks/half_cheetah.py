@@ -7,10 +7,11 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from evaluation.tasks.base import ResetSample, Sim, Task, TaskState, Transition, WarpSizes, numpy_sum
+from evaluation.tasks.base import ResetSample, Sim, TaskState, Transition, WarpSizes
+from evaluation.tasks.forward_runner import ForwardRunnerTask
 
 
-class HalfCheetah(Task):
+class HalfCheetah(ForwardRunnerTask):
     """Planar cheetah: reward forward velocity, pay a control cost; never terminates."""
 
     env_id = "HalfCheetah-v5"
@@ -31,9 +32,6 @@ class HalfCheetah(Task):
     def observation(self, sim: Sim, state: TaskState, t: torch.Tensor) -> torch.Tensor:
         return torch.cat((sim.qpos[:, 1:], sim.qvel), dim=1)
 
-    def before_step(self, sim: Sim, state: TaskState) -> dict[str, torch.Tensor]:
-        return {"x_position": sim.qpos[:, 0].clone()}
-
     def transition(
         self,
         sim: Sim,
@@ -42,9 +40,7 @@ class HalfCheetah(Task):
         state: TaskState,
         t: torch.Tensor,
     ) -> Transition:
-        x_velocity = (sim.qpos[:, 0] - before["x_position"]) / self.dt
-        forward_reward = self.forward_reward_weight * x_velocity
-        ctrl_cost = self.ctrl_cost_weight * numpy_sum(torch.square(action))
+        _, forward_reward, ctrl_cost = self.forward_and_ctrl(sim, action, before)
         reward = forward_reward - ctrl_cost
         terminated = torch.zeros_like(reward, dtype=torch.bool)
         return Transition(reward=reward, terminated=terminated, success=terminated.clone(), state=state)

@@ -7,10 +7,11 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from evaluation.tasks.base import ResetSample, Sim, Task, TaskState, Transition, numpy_sum
+from evaluation.tasks.base import ResetSample, Sim, TaskState, Transition
+from evaluation.tasks.forward_runner import ForwardRunnerTask
 
 
-class PlanarWalkerTask(Task):
+class PlanarWalkerTask(ForwardRunnerTask):
     """A planar runner that terminates when unhealthy; subclasses define :meth:`is_healthy`."""
 
     forward_reward_weight = 1.0
@@ -34,9 +35,6 @@ class PlanarWalkerTask(Task):
         velocity = torch.clamp(sim.qvel, -10.0, 10.0)
         return torch.cat((position, velocity), dim=1)
 
-    def before_step(self, sim: Sim, state: TaskState) -> dict[str, torch.Tensor]:
-        return {"x_position": sim.qpos[:, 0].clone()}
-
     def transition(
         self,
         sim: Sim,
@@ -45,9 +43,7 @@ class PlanarWalkerTask(Task):
         state: TaskState,
         t: torch.Tensor,
     ) -> Transition:
-        x_velocity = (sim.qpos[:, 0] - before["x_position"]) / self.dt
+        x_velocity, forward_reward, ctrl_cost = self.forward_and_ctrl(sim, action, before)
         healthy = self.is_healthy(sim)
-        forward_reward = self.forward_reward_weight * x_velocity
-        ctrl_cost = self.ctrl_cost_weight * numpy_sum(torch.square(action))
         reward = forward_reward + healthy.to(x_velocity.dtype) * self.healthy_reward - ctrl_cost
         return Transition(reward=reward, terminated=~healthy, success=self.no_success(reward), state=state)
