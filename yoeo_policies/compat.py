@@ -51,45 +51,39 @@ def _joint_id(model, name: str) -> int:
     return joint_id
 
 
+def _joint_slice(model, name: str, position: bool, ball: int) -> slice:
+    """The joint's entries in ``qpos`` (``position``) or ``qvel``; ``ball`` is the size used for a ball joint."""
+    joint_id = _joint_id(model, name)
+    start = int(model.jnt_qposadr[joint_id] if position else model.jnt_dofadr[joint_id])
+    return slice(start, start + _joint_ndim(model, joint_id, free=7 if position else 6, ball=ball))
+
+
+def _set_joint(target: np.ndarray, where: slice, name: str, value) -> None:
+    value = np.array(value)
+    if where.stop - where.start > 1:
+        assert value.shape == (where.stop - where.start,), f"Value has incorrect shape {name}: {value}"
+    target[where] = value
+
+
 def _set_joint_qpos(model, data, name, value):
     """Set the joint positions (qpos) of the model."""
-    joint_id = _joint_id(model, name)
-    ndim = _joint_ndim(model, joint_id, free=7, ball=4)
-    start_idx = model.jnt_qposadr[joint_id]
-    end_idx = start_idx + ndim
-    value = np.array(value)
-    if ndim > 1:
-        assert value.shape == (end_idx - start_idx,), f"Value has incorrect shape {name}: {value}"
-    data.qpos[start_idx:end_idx] = value
+    _set_joint(data.qpos, _joint_slice(model, name, position=True, ball=4), name, value)
 
 
 def _set_joint_qvel(model, data, name, value):
     """Set the joints linear and angular (qvel) of the model."""
-    joint_id = _joint_id(model, name)
-    ndim = _joint_ndim(model, joint_id, free=6, ball=3)
-    start_idx = model.jnt_dofadr[joint_id]
-    end_idx = start_idx + ndim
-    value = np.array(value)
-    if ndim > 1:
-        assert value.shape == (end_idx - start_idx,), f"Value has incorrect shape {name}: {value}"
-    data.qvel[start_idx:end_idx] = value
+    _set_joint(data.qvel, _joint_slice(model, name, position=False, ball=3), name, value)
 
 
 def _get_joint_qpos(model, data, name):
     """Return the joints position and orientation (qpos) of the model."""
-    joint_id = _joint_id(model, name)
-    ndim = _joint_ndim(model, joint_id, free=7, ball=4)
-    start_idx = model.jnt_qposadr[joint_id]
-    return data.qpos[start_idx : start_idx + ndim].copy()
+    return data.qpos[_joint_slice(model, name, position=True, ball=4)].copy()
 
 
 def _get_joint_qvel(model, data, name):
     """Return the joints linear and angular velocities (qvel) of the model."""
-    joint_id = _joint_id(model, name)
     # ball=4 reproduces the upstream function exactly (it returns 4 entries for a ball joint).
-    ndim = _joint_ndim(model, joint_id, free=6, ball=4)
-    start_idx = model.jnt_dofadr[joint_id]
-    return data.qvel[start_idx : start_idx + ndim].copy()
+    return data.qvel[_joint_slice(model, name, position=False, ball=4)].copy()
 
 
 def patch_gymnasium_robotics_kitchen() -> bool:
