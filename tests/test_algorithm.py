@@ -182,3 +182,14 @@ def test_compiled_losses_give_the_eager_updates():
     np.testing.assert_allclose(runs[1][0], runs[0][0], rtol=1e-5)
     torch.testing.assert_close(runs[1][1], runs[0][1], rtol=1e-5, atol=1e-6)
     assert runs[0][1].abs().sum() > 0
+
+
+def test_compile_losses_auto_compiles_on_cuda_only():
+    """The default compiles the losses on CUDA (measured faster there) and not on the CPU; an explicit bool wins."""
+    config = YOEOConfig()
+    assert config.compile_losses == "auto"
+    assert config.compiles_losses_on(torch.device("cuda")) and not config.compiles_losses_on(torch.device("cpu"))
+    assert YOEOConfig(compile_losses=True).compiles_losses_on(torch.device("cpu"))
+    assert not YOEOConfig.from_dict({"compile_losses": False}).compiles_losses_on(torch.device("cuda"))
+    with pytest.raises(ValueError, match="compile_losses"):
+        YOEOConfig(compile_losses="yes")  # type: ignore[arg-type]

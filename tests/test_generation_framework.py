@@ -348,3 +348,20 @@ def test_repository_manifests_are_consistent(monkeypatch):
             assert m.generated.transitions == m.target_transitions or not m.exact_size
     assert find_manifest("yoeo-gen/pen/expert-v0").params["episode_steps"] == 100
     assert find_manifest("yoeo-gen/door/expert-v0").target_transitions == 1_000_000
+
+
+def test_manifest_records_write_the_home_directory_as_tilde(monkeypatch, tmp_path):
+    """Generation records are committed: a path under this machine's home must not leak into them."""
+    from yoeo_policies.generation import runner
+
+    monkeypatch.setattr(runner.Path, "home", classmethod(lambda cls: tmp_path))
+    record = {"run": {"directory": str(tmp_path / "sac" / "Hopper-v5-seed0"), "files": [str(tmp_path)]},
+              "other": str(tmp_path) + "-not-below", "n": 3}
+    assert runner._without_home(record) == {"run": {"directory": "~/sac/Hopper-v5-seed0", "files": ["~"]},
+                                            "other": str(tmp_path) + "-not-below", "n": 3}
+
+
+def test_repository_manifests_hold_no_machine_paths():
+    for path in sorted(Path(__file__).resolve().parents[1].joinpath("datasets").glob("*/*.json")):
+        text = path.read_text()
+        assert '"/root/' not in text and '"/home/' not in text and '"/tmp/' not in text, path

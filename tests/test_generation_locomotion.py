@@ -12,6 +12,7 @@ import torch
 from yoeo_policies.generation import find_manifest
 from yoeo_policies.generation import locomotion as L
 from yoeo_policies.online import OnlineTrainConfig, load_behaviour, sac_run_dir, train_online
+from yoeo_policies.online.behaviour import MediumReplayMissingError
 
 EPISODE_STEPS = 40
 
@@ -132,7 +133,8 @@ def test_medium_replay_is_the_training_data_up_to_the_medium_snapshot(work):
     assert torn.num_transitions == 7
 
 
-def test_missing_run_is_an_error_naming_the_command_unless_training_is_allowed(tmp_path):
+def test_missing_run_is_an_error_naming_the_command_unless_training_is_allowed(tmp_path, monkeypatch):
+    monkeypatch.setattr(L, "SHIPPED_BEHAVIOUR_DIR", tmp_path / "nothing-shipped")
     work = tmp_path / "locomotion" / "walker-v0"
     work.mkdir(parents=True)
     with pytest.raises(L.BehaviourRunMissingError, match="yoeo online-train --env Hopper-v5 --out"):
@@ -163,3 +165,28 @@ def test_generate_dataset_writes_medium_replay_and_medium_as_minari_datasets(wor
         assert record.recipe_stats["recipe"] == f"locomotion.{kind}"
         assert record.recipe_stats["behaviour_policy"]["role"] == "medium"
         assert load_generated(record.minari_id).sha256() == record.sha256
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5"])
+def test_shipped_behaviour_policies_load_and_verify(env_id):
+    """The package ships the actors behind the published medium/expert datasets, with their checksums."""
+    shipped = L.SHIPPED_BEHAVIOUR_DIR / f"{env_id}-seed0"
+    behaviour = load_behaviour(shipped)
+    assert behaviour.env_id == env_id
+    obs_dim = behaviour.meta["actor_spec"]["obs_dim"]
+    for role in ("medium", "expert"):
+        actor = behaviour.actor(role)
+        assert actor(torch.zeros(1, obs_dim)) is not None
+    medium, expert = (behaviour.describe(r)["evaluated_return"] for r in ("medium", "expert"))
+    assert medium < expert
+
+
+def test_shipped_policies_generate_expert_data_but_not_medium_replay(tmp_path):
+    """With no local SAC run the recipes fall back to the shipped actors; medium-replay then says what it lacks."""
+    work = tmp_path / "locomotion" / "hopper-expert-v0"
+    work.mkdir(parents=True)
+    data = generate("expert", work, 30)
+    assert data.num_transitions == 30
+    assert data.metadata["behaviour_run"]["directory"] == str(L.SHIPPED_BEHAVIOUR_DIR / "Hopper-v5-seed0")
+    with pytest.raises(MediumReplayMissingError, match="medium-replay archive"):
+        generate("medium-replay", work, 30)

@@ -78,7 +78,7 @@ class YOEOConfig:
     actor: ActorConfig = field(default_factory=ActorConfig)
     nonparametric: NonParametricConfig = field(default_factory=NonParametricConfig)
     capture: Literal["auto", "cuda-graph", "none"] = "auto"  # CUDA-graph the training step on CUDA
-    compile_losses: bool = False  # torch.compile the loss computations (fuses their kernels; compiles ~1 min)
+    compile_losses: bool | Literal["auto"] = "auto"  # torch.compile the losses; "auto": on CUDA (faster there)
     log_interval: int = 1000  # steps between logged metrics
     diagnostics_states: int = 5000  # dataset states used for the Monte-Carlo diagnostics
 
@@ -111,12 +111,23 @@ class YOEOConfig:
             (self.nonparametric.index in ("auto", "exact", "ivf", "hnsw"),
              "nonparametric.index must be auto, exact, ivf or hnsw"),
             (self.capture in ("auto", "cuda-graph", "none"), "capture must be auto, cuda-graph or none"),
+            (self.compile_losses in ("auto", True, False), "compile_losses must be 'auto', true or false"),
             (self.value.steps >= 0 and self.action_value.steps >= 0, "steps must be >= 0"),
             (self.log_interval >= 1, "log_interval must be >= 1"),
         ]
         for ok, message in checks:
             if not ok:
                 raise ValueError(f"invalid YOEOConfig: {message}")
+
+    def compiles_losses_on(self, device: Any) -> bool:
+        """Resolve ``compile_losses`` for a device: ``"auto"`` compiles on CUDA only.
+
+        On an H100 the compiled losses make a CUDA-graph step 16-18% faster (bench/bench_training.py); on the CPU
+        compilation costs more than it saves in short runs.
+        """
+        if self.compile_losses == "auto":
+            return getattr(device, "type", str(device)) == "cuda"
+        return bool(self.compile_losses)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (tuples become lists)."""

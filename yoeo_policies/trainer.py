@@ -191,7 +191,7 @@ def train(
                            truncation=config.truncation, device=device)
     learner = YOEOLearner(dataset.obs_dim, dataset.act_dim, config).to(device)
     learner.make_optimizers(capturable=should_capture(config.capture, device))
-    if config.compile_losses:
+    if config.compiles_losses_on(device):
         learner.compile_losses()
     log = MetricsLog(out_path)
     timings: dict[str, float] = {}

@@ -11,8 +11,10 @@
 
 Where the SAC run is. The five datasets of a task share one SAC run, found at the first of:
 ``params["sac_run"]``; ``$YOEO_SAC_RUNS_DIR/<env_id>-seed<sac_seed>``; ``<work_dir>/sac/...``;
-``<work_dir>/../sac/...`` (the generation work root's ``<family>/sac/``, shared by the family's datasets). Only
-its ``behaviour/`` export is read. When there is none, the run is trained there first if ``device`` is CUDA
+``<work_dir>/../sac/...`` (the generation work root's ``<family>/sac/``, shared by the family's datasets); and
+last the behaviour policies shipped with the package (``datasets/locomotion/behaviour/<env_id>-seed<N>/``: the
+actors of the run that made the published datasets, without its medium-replay archive). Only its ``behaviour/``
+export is read. When there is none, the run is trained there first if ``device`` is CUDA
 (minutes on MuJoCo Warp) or ``params["train_if_missing"]`` is true (tiny runs); otherwise the recipe stops
 with the ``yoeo online-train`` command that makes it. ``params["sac"]`` overrides
 :class:`~yoeo_policies.online.trainer.OnlineTrainConfig` fields of that run (the run directory's name then
@@ -41,6 +43,9 @@ from ..online.trainer import BEHAVIOUR_DIR, OnlineTrainConfig, train_online
 
 SAC_RUNS_ENV = "YOEO_SAC_RUNS_DIR"
 """Environment variable naming the directory of the SAC runs (``<env_id>-seed<N>[-<hash>]`` inside)."""
+
+SHIPPED_BEHAVIOUR_DIR = Path(__file__).resolve().parent / "manifests" / "locomotion" / "behaviour"
+"""The SAC behaviour exports shipped with the package (actors and provenance, no medium-replay archive)."""
 
 DEFAULT_SIZE = 1_000_000
 LOCOMOTION_TASKS = ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5")
@@ -275,6 +280,8 @@ def sac_run_candidates(manifest: Any, work_dir: Path) -> list[Path]:
         found.append(Path(os.environ[SAC_RUNS_ENV]).expanduser() / name)
     work = Path(work_dir)
     found += [work / "sac" / name, work.parent / "sac" / name]
+    if not params.get("sac_run"):
+        found.append(SHIPPED_BEHAVIOUR_DIR / name)
     return found
 
 
@@ -287,7 +294,8 @@ def _behaviour(manifest: Any, params: Mapping[str, Any], device: str, progress: 
             if behaviour.env_id != manifest.env_id:
                 raise ValueError(f"the SAC run in {run} is of {behaviour.env_id}, not {manifest.env_id}")
             return behaviour, run, False
-    target = candidates[0] if params.get("sac_run") or os.environ.get(SAC_RUNS_ENV) else candidates[-1]
+    writable = [c for c in candidates if SHIPPED_BEHAVIOUR_DIR not in c.parents]
+    target = writable[0] if params.get("sac_run") or os.environ.get(SAC_RUNS_ENV) else writable[-1]
     overrides = dict(params.get("sac") or {})
     sac_seed = int(params.get("sac_seed", 0))
     can_train = torch.device(device).type == "cuda" or bool(params.get("train_if_missing", False))

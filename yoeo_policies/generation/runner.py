@@ -239,7 +239,7 @@ def generate_dataset(
         device=device,
         machine=machine_info(device),
         versions=package_versions(),
-        recipe_stats=_json_ready(data.metadata),
+        recipe_stats=_without_home(_json_ready(data.metadata)),
     )
     start = time.perf_counter()
     reference = manifest.reference_score()
@@ -314,6 +314,18 @@ def _update_minari_metadata(minari_id: str, entries: dict[str, Any]) -> None:
     extra = dict(mds.storage.metadata.get("yoeo_metadata") or {})
     extra.update(entries)
     mds.storage.update_metadata({"yoeo_metadata": extra})
+
+
+def _without_home(value: Any) -> Any:
+    """The record with this machine's home directory written as ``~``: manifests are committed and shared."""
+    home = str(Path.home())
+    if isinstance(value, dict):
+        return {k: _without_home(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_without_home(v) for v in value]
+    if isinstance(value, str) and home not in ("", "/") and (value == home or value.startswith(home + "/")):
+        return "~" + value[len(home):]
+    return value
 
 
 def _json_ready(value: Any) -> Any:

@@ -80,6 +80,13 @@ class BehaviourPolicies:
         """The archived episodes up to the medium snapshot, in chronological order, each with
         ``{"world", "start_iteration", "cut"}``."""
         found: list[tuple[Episode, dict[str, Any]]] = []
+        missing = [part["file"] for part in self.meta["medium_replay"]["parts"]
+                   if not (self.directory / part["file"]).is_file()]
+        if missing:
+            raise MediumReplayMissingError(
+                f"{self.directory} lacks the medium-replay archive {', '.join(missing)}: the policies shipped with "
+                "the package carry no archive (tens of MB per task); medium-replay needs the SAC run's own "
+                "behaviour/ export, copied whole from the machine that trained it")
         for part in self.meta["medium_replay"]["parts"]:
             path = self.directory / part["file"]
             read_tensors(path, part)  # size and sha256 check
@@ -97,16 +104,25 @@ class BehaviourPolicies:
         return found
 
 
+class MediumReplayMissingError(RunStateError):
+    """A ``behaviour/`` export without its medium-replay archive (the shipped policies) was asked for it."""
+
+
 def load_behaviour(run_dir: str | os.PathLike[str]) -> BehaviourPolicies:
     """Open a run's ``behaviour/`` export (``run_dir`` may be the run or the export itself) and verify the
-    format and every file's checksum."""
+    format and every file's checksum.
+
+    The actors (``policies.safetensors``) must be there; the medium-replay parts may be absent (the copies shipped
+    with the package leave them out), in which case only :meth:`BehaviourPolicies.medium_replay` fails.
+    """
     run = Path(run_dir)
     directory = run if (run / "behaviour.json").is_file() else run / BEHAVIOUR_DIR
     meta = read_json(directory / "behaviour.json", "SAC behaviour export")
     fmt = meta.get("format", {})
     if fmt.get("name") != BEHAVIOUR_FORMAT or fmt.get("version") != FORMAT_VERSION:
         raise RunStateError(f"{directory} is not a {BEHAVIOUR_FORMAT} v{FORMAT_VERSION} export ({fmt!r})")
+    archive = {part["file"] for part in meta.get("medium_replay", {}).get("parts", [])}
     for name, entry in meta["files"].items():
-        if name.endswith(".safetensors"):
+        if name.endswith(".safetensors") and not (name in archive and not (directory / name).is_file()):
             read_tensors(directory / name, entry)
     return BehaviourPolicies(directory, meta)
