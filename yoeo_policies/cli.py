@@ -20,10 +20,15 @@ _COMMAND_MODULES: tuple[str, ...] = ("yoeo_policies.cli_registry", "yoeo_policie
 
 
 def _load_dataset(spec: str, download: bool):
-    """Resolve ``--dataset``: an HDF5 path (``*.hdf5``/``*.h5``), ``synthetic:hopper[:STEPS]``, or a Minari id."""
+    """Resolve ``--dataset``: an HDF5 path (``*.hdf5``/``*.h5``), ``synthetic:hopper[:STEPS]``, a dataset pack
+    (``pack:DIR``, or a directory holding ``pack.json``; see ``data.pack``, checksums verified), or a Minari id."""
+    path = Path(spec)
+    if spec.startswith("pack:") or (path.is_dir() and (path / "pack.json").is_file()):
+        from .data.pack import read_pack
+
+        return read_pack(spec[len("pack:"):] if spec.startswith("pack:") else path)
     from .data import sources
 
-    path = Path(spec)
     if path.suffix in (".hdf5", ".h5"):
         return sources.load_d4rl_hdf5(path)
     if spec.startswith("synthetic:"):

@@ -1,0 +1,426 @@
+"""Dataset packs: exact round trips, part limits, every corruption named, atomic writes, carry directories, CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from yoeo_policies.cli import _load_dataset, main
+from yoeo_policies.data import DictFlattenAdapter, Episode, EpisodeDataset, write_minari_dataset
+from yoeo_policies.data import pack as pack_module
+from yoeo_policies.data.pack import (
+    PackCorruptError,
+    PackError,
+    PackFormatError,
+    PackMissingFileError,
+    describe_pack,
+    is_pack,
+    read_pack,
+    spread_pack,
+    write_pack,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _episode(rng, steps, obs_dim, act_dim, *, terminal=False, truncated=False, obs_dtype=np.float32,
+             act_dtype=np.float32, rew_dtype=np.float64) -> Episode:
+    term, trunc = np.zeros(steps, bool), np.zeros(steps, bool)
+    term[-1], trunc[-1] = terminal, truncated
+    return Episode(rng.normal(size=(steps + 1, obs_dim)).astype(obs_dtype),
+                   rng.uniform(-1, 1, (steps, act_dim)).astype(act_dtype),
+                   rng.normal(size=steps).astype(rew_dtype), term, trunc)
+
+
+def flat_dataset(seed: int = 0, obs_dtype=np.float32, act_dtype=np.float32, rew_dtype=np.float64) -> EpisodeDataset:
+    """Hopper-sized episodes: terminated, truncated, one of a single step, and an unfinished last one."""
+    rng = np.random.default_rng(seed)
+    kinds = dict(obs_dtype=obs_dtype, act_dtype=act_dtype, rew_dtype=rew_dtype)
+    episodes = [_episode(rng, 37, 11, 3, terminal=True, **kinds), _episode(rng, 50, 11, 3, truncated=True, **kinds),
+                _episode(rng, 1, 11, 3, terminal=True, **kinds), _episode(rng, 120, 11, 3, truncated=True, **kinds),
+                _episode(rng, 23, 11, 3, **kinds)]
+    return EpisodeDataset(episodes, env_id="Hopper-v5", dataset_id="testing/hopper-pack-v0",
+                          adapter={"type": "identity", "dim": 11}, ref_min_score=-20.272305, ref_max_score=3234.3,
+                          metadata={"seed": seed, "nested": {"list": [1, 2.5, None], "text": "ünïcode"}})
+
+
+def dict_dataset() -> EpisodeDataset:
+    """Dict observations flattened by a dict_flatten adapter (kitchen-like), float64 rewards."""
+    space = gym.spaces.Dict({
+        "observation": gym.spaces.Box(-1, 1, (5,), np.float32),
+        "achieved_goal": gym.spaces.Dict({"kettle": gym.spaces.Box(-1, 1, (3,), np.float32),
+                                          "microwave": gym.spaces.Box(-1, 1, (1,), np.float32)}),
+    })
+    adapter = DictFlattenAdapter.from_space(space)
+    space.seed(1)
+    rng = np.random.default_rng(1)
+    episodes = []
+    for steps, (term, trunc) in zip((6, 9, 4), ((True, False), (False, True), (False, False))):
+        raw = [space.sample() for _ in range(steps + 1)]
+        obs = np.stack([adapter(o) for o in raw])
+        t, u = np.zeros(steps, bool), np.zeros(steps, bool)
+        t[-1], u[-1] = term, trunc
+        episodes.append(Episode(obs, rng.uniform(-1, 1, (steps, 9)).astype(np.float32), rng.normal(size=steps), t, u))
+    return EpisodeDataset(episodes, env_id="FrankaKitchen-v1", dataset_id="testing/kitchen-pack-v0",
+                          adapter=adapter.to_json(), metadata={"tasks": ["kettle", "microwave"]})
+
+
+def assert_same(a: EpisodeDataset, b: EpisodeDataset) -> None:
+    assert a.sha256() == b.sha256()
+    assert (a.dataset_id, a.env_id, a.adapter, a.ref_min_score, a.ref_max_score, a.metadata) == (
+        b.dataset_id, b.env_id, b.adapter, b.ref_min_score, b.ref_max_score, b.metadata)
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        for name in ("observations", "actions", "rewards", "terminations", "truncations"):
+            u, v = getattr(x, name), getattr(y, name)
+            assert u.dtype == v.dtype and u.shape == v.shape and u.tobytes() == v.tobytes(), name
+
+
+# --------------------------------------------------------------------------------------------------- round trips
+
+
+@pytest.mark.parametrize("make", [flat_dataset, dict_dataset], ids=["flat", "dict"])
+def test_round_trip_is_exact(tmp_path, make):
+    dataset = make()
+    summary = write_pack(dataset, tmp_path / "pack")
+    assert summary.sha256 == dataset.sha256() and summary.episodes == len(dataset)
+    assert summary.transitions == dataset.num_transitions and len(summary.parts) == 1
+    assert is_pack(tmp_path / "pack") and not is_pack(tmp_path)
+    back = read_pack(tmp_path / "pack")
+    assert_same(dataset, back)
+    assert [ep.terminal for ep in back] == [ep.terminal for ep in dataset]
+    assert sorted(os.listdir(tmp_path)) == ["pack"]  # no temporary directory left
+
+
+def test_dtypes_are_kept_not_converted(tmp_path):
+    dataset = flat_dataset(obs_dtype=np.float64, act_dtype=np.float16, rew_dtype=np.float32)
+    write_pack(dataset, tmp_path / "pack")
+    back = read_pack(tmp_path / "pack")
+    assert back[0].observations.dtype == np.float64 and back[0].actions.dtype == np.float16
+    assert back[0].rewards.dtype == np.float32
+    assert_same(dataset, back)
+    manifest = json.loads((tmp_path / "pack" / "pack.json").read_text())
+    assert manifest["arrays"]["observations"]["dtype"] == "float64"
+    assert manifest["arrays"]["observations"]["shape"] == [dataset.num_transitions + len(dataset), 11]
+    assert manifest["dataset"]["adapter"] == dataset.adapter and manifest["sha256"] == dataset.sha256()
+
+
+def test_mixed_dtypes_are_refused(tmp_path):
+    a, b = flat_dataset(), flat_dataset(obs_dtype=np.float64)
+    mixed = EpisodeDataset([a[0], b[1]], dataset_id="mixed")
+    with pytest.raises(PackError, match="observations in different dtypes"):
+        write_pack(mixed, tmp_path / "pack")
+    assert not (tmp_path / "pack").exists()
+
+
+def test_tiny_parts_respect_the_limit_and_split_arrays(tmp_path):
+    dataset = flat_dataset()
+    limit = 4096
+    summary = write_pack(dataset, tmp_path / "pack", part_bytes=limit)
+    sizes = [(tmp_path / "pack" / p.name).stat().st_size for p in summary.parts]
+    assert len(sizes) > 3 and max(sizes) <= limit and sizes == [p.size for p in summary.parts]
+    chunks = json.loads((tmp_path / "pack" / "pack.json").read_text())["arrays"]["observations"]["chunks"]
+    assert len(chunks) > 1 and chunks[0]["stop"] == chunks[1]["start"]
+    assert_same(dataset, read_pack(tmp_path / "pack"))
+    with pytest.raises(PackError, match="too small"):
+        write_pack(dataset, tmp_path / "small", part_bytes=2048 + 40)  # header reserve + less than one obs row
+    with pytest.raises(PackError, match="part_mib"):
+        write_pack(dataset, tmp_path / "small", part_mib=0)
+
+
+# --------------------------------------------------------------------------------------------------- errors
+
+
+@pytest.fixture
+def packed(tmp_path) -> tuple[EpisodeDataset, Path]:
+    dataset = flat_dataset()
+    write_pack(dataset, tmp_path / "pack", part_bytes=8192)
+    return dataset, tmp_path / "pack"
+
+
+def test_missing_part(packed):
+    _, directory = packed
+    (directory / "part-00001.safetensors").unlink()
+    with pytest.raises(PackMissingFileError, match="part-00001.safetensors is missing"):
+        read_pack(directory)
+
+
+def test_wrong_size(packed):
+    _, directory = packed
+    with open(directory / "part-00002.safetensors", "ab") as handle:
+        handle.write(b"\0")
+    with pytest.raises(PackCorruptError, match=r"part-00002.safetensors has \d+ bytes"):
+        read_pack(directory)
+    data = (directory / "part-00002.safetensors").read_bytes()
+    (directory / "part-00002.safetensors").write_bytes(data[:-100])
+    with pytest.raises(PackCorruptError, match="truncated"):
+        read_pack(directory)
+
+
+def test_corrupted_part(packed):
+    _, directory = packed
+    path = directory / "part-00000.safetensors"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(PackCorruptError, match="part-00000.safetensors is corrupted: sha256"):
+        read_pack(directory)
+
+
+def test_unknown_format_version_and_bad_manifest(packed):
+    _, directory = packed
+    path = directory / "pack.json"
+    original = json.loads(path.read_text())
+    path.write_text(json.dumps({**original, "format": "something-else"}))
+    with pytest.raises(PackFormatError, match=r"pack.json: unknown format 'something-else'"):
+        read_pack(directory)
+    path.write_text(json.dumps({**original, "version": 99}))
+    with pytest.raises(PackFormatError, match="version 99 is not supported"):
+        read_pack(directory)
+    path.write_text("{not json")
+    with pytest.raises(PackFormatError, match="pack.json is not valid JSON"):
+        read_pack(directory)
+    path.write_text(json.dumps({k: v for k, v in original.items() if k != "parts"}))
+    with pytest.raises(PackFormatError, match="missing field 'parts'"):
+        read_pack(directory)
+    escaping = {**original, "parts": [{**original["parts"][0], "name": "../elsewhere.safetensors"}]}
+    path.write_text(json.dumps(escaping))
+    with pytest.raises(PackFormatError, match="not a plain file name"):
+        read_pack(directory)
+    path.unlink()
+    with pytest.raises(PackMissingFileError, match="pack.json not found"):
+        read_pack(directory)
+    with pytest.raises(PackMissingFileError, match="does not exist"):
+        read_pack(directory.parent / "nowhere")
+
+
+def test_recorded_dataset_sha256_is_checked(packed):
+    _, directory = packed
+    path = directory / "pack.json"
+    manifest = json.loads(path.read_text())
+    path.write_text(json.dumps({**manifest, "sha256": "0" * 64}))
+    with pytest.raises(PackCorruptError, match="rebuilt dataset has sha256"):
+        read_pack(directory)
+
+
+# --------------------------------------------------------------------------------------------------- atomicity
+
+
+def test_failed_write_leaves_nothing_and_keeps_the_old_pack(tmp_path, monkeypatch):
+    dataset = flat_dataset()
+    real_write = pack_module._write_file
+    calls = []
+
+    def failing(path, data):
+        calls.append(path.name)
+        if len(calls) == 2:
+            raise OSError("disk full")
+        real_write(path, data)
+
+    monkeypatch.setattr(pack_module, "_write_file", failing)
+    with pytest.raises(OSError, match="disk full"):
+        write_pack(dataset, tmp_path / "pack", part_bytes=8192)
+    assert os.listdir(tmp_path) == []
+
+    monkeypatch.setattr(pack_module, "_write_file", real_write)
+    write_pack(dataset, tmp_path / "pack")
+    with pytest.raises(FileExistsError, match="already exists"):
+        write_pack(flat_dataset(seed=1), tmp_path / "pack")
+    calls.clear()
+    monkeypatch.setattr(pack_module, "_write_file", failing)
+    with pytest.raises(OSError, match="disk full"):
+        write_pack(flat_dataset(seed=1), tmp_path / "pack", part_bytes=8192, overwrite=True)
+    assert os.listdir(tmp_path) == ["pack"]
+    assert read_pack(tmp_path / "pack").sha256() == dataset.sha256()
+
+    monkeypatch.setattr(pack_module, "_write_file", real_write)
+    write_pack(flat_dataset(seed=1), tmp_path / "pack", overwrite=True)
+    assert read_pack(tmp_path / "pack").sha256() == flat_dataset(seed=1).sha256()
+
+
+def test_a_directory_that_is_not_a_pack_is_never_replaced(tmp_path):
+    (tmp_path / "work").mkdir()
+    (tmp_path / "work" / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="not a dataset pack"):
+        write_pack(flat_dataset(), tmp_path / "work", overwrite=True)
+    assert (tmp_path / "work" / "notes.txt").read_text() == "keep me"
+
+
+# --------------------------------------------------------------------------------------------------- carrying
+
+
+def test_spread_pack_over_carry_directories(tmp_path):
+    dataset = flat_dataset()
+    summary = write_pack(dataset, tmp_path / "pack", part_bytes=4096)
+    budget = 10000
+    carried = spread_pack(tmp_path / "pack", str(tmp_path / "carry" / "hop-"), carry_bytes=budget,
+                          remote_dir="/tmp/packs/hop")
+    assert [c.path.name for c in carried] == [f"hop-{k}" for k in range(1, len(carried) + 1)]
+    assert len(carried) > 1
+    names = [name for c in carried for name in c.files]
+    assert sorted(names) == sorted([p.name for p in summary.parts] + ["pack.json"])
+    for c in carried:
+        on_disk = sum(f.stat().st_size for f in c.path.iterdir())
+        assert on_disk == c.size <= budget and sorted(os.listdir(c.path)) == sorted(c.files)
+        assert c.command == f"mkdir -p /tmp/packs/hop && cp {c.path}/* /tmp/packs/hop/"
+    holder = next(k for k, c in enumerate(carried) if "pack.json" in c.files)  # the first one with room
+    assert all(c.size + summary.manifest_size > budget for c in carried[:holder])
+
+    remote = tmp_path / "remote"
+    for c in carried:  # what the printed lines do
+        subprocess.run(c.command.replace("/tmp/packs/hop", str(remote)), shell=True, check=True)
+    assert_same(dataset, read_pack(remote))
+
+    again = spread_pack(tmp_path / "pack", str(tmp_path / "carry" / "hop-"), carry_bytes=budget)
+    assert [c.files for c in again] == [c.files for c in carried]  # earlier carry directories are replaced
+    with pytest.raises(PackError, match="more than the carry budget"):
+        spread_pack(tmp_path / "pack", str(tmp_path / "other-"), carry_bytes=3000)
+    (tmp_path / "mine-1").mkdir()
+    (tmp_path / "mine-1" / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="holds other files"):
+        spread_pack(tmp_path / "pack", str(tmp_path / "mine-"), carry_bytes=budget)
+    assert (tmp_path / "mine-1" / "notes.txt").exists()
+
+
+# --------------------------------------------------------------------------------------------------- light imports
+
+
+def test_pack_reading_needs_no_minari(tmp_path):
+    write_pack(flat_dataset(), tmp_path / "pack")
+    code = f"""
+import sys
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name == "minari" or name.startswith("minari.") or name == "h5py":
+            raise ImportError("blocked " + name)
+sys.meta_path.insert(0, Block())
+from yoeo_policies.cli import _load_dataset
+data = _load_dataset("pack:{tmp_path / 'pack'}", download=False)
+assert "minari" not in sys.modules and "h5py" not in sys.modules
+print(data.sha256())
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True).stdout
+    assert out.strip() == flat_dataset().sha256()
+
+
+# --------------------------------------------------------------------------------------------------- CLI
+
+
+def test_load_dataset_accepts_pack_prefix_and_a_pack_directory(tmp_path):
+    dataset = dict_dataset()
+    write_pack(dataset, tmp_path / "pack")
+    assert_same(dataset, _load_dataset(f"pack:{tmp_path / 'pack'}", download=False))
+    assert_same(dataset, _load_dataset(str(tmp_path / "pack"), download=False))
+    with pytest.raises(PackMissingFileError):
+        _load_dataset(f"pack:{tmp_path / 'missing'}", download=False)
+
+
+def test_cli_pack_and_train_from_the_pack(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    dataset = flat_dataset()
+    write_minari_dataset(dataset, "testing/hopper-pack-v0")
+    out = tmp_path / "pack"
+    assert main(["datasets", "pack", "testing/hopper-pack-v0", "--out", str(out), "--part-mib", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "part-00000.safetensors" in printed and "bytes" in printed and dataset.sha256() in printed
+    assert describe_pack(out).sha256 == dataset.sha256()
+
+    assert main(["datasets", "pack", "testing/hopper-pack-v0", "--out", str(out)]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+
+    run = tmp_path / "run"
+    assert main(["train", "--dataset", f"pack:{out}", "--out", str(run), "--device", "cpu",
+                 "--value-steps", "2", "--q-steps", "2"]) == 0
+    assert json.loads((run / "checkpoint" / "config.json").read_text())["env_id"] == "Hopper-v5"
+    capsys.readouterr()
+
+    (out / "part-00000.safetensors").write_bytes(b"broken")
+    assert main(["train", "--dataset", f"pack:{out}", "--out", str(tmp_path / "run2"), "--device", "cpu",
+                 "--value-steps", "2", "--q-steps", "2"]) == 2
+    assert "part-00000.safetensors has 6 bytes" in capsys.readouterr().err
+
+
+def test_cli_pack_with_carry_dirs(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    import h5py
+
+    rng = np.random.default_rng(0)
+    with h5py.File("hopper.hdf5", "w") as f:
+        f["observations"] = rng.normal(size=(40000, 11)).astype(np.float32)
+        f["actions"] = rng.uniform(-1, 1, size=(40000, 3)).astype(np.float32)
+        f["rewards"] = rng.normal(size=40000).astype(np.float32)
+        f["terminals"] = np.eye(1, 40000, 9999, dtype=bool)[0]
+        f["timeouts"] = np.eye(1, 40000, 39999, dtype=bool)[0]
+    assert main(["datasets", "pack", "hopper.hdf5", "--out", "pack", "--carry-dirs", ".carry/hop-",
+                 "--carry-mib", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "call 1: carry [\".carry/hop-1\"]" in printed and "call 3: carry" in printed
+    assert "mkdir -p /tmp/packs/pack && cp .carry/hop-2/* /tmp/packs/pack/" in printed
+    assert "--dataset pack:/tmp/packs/pack" in printed
+    for k in (1, 2, 3):
+        assert sum(f.stat().st_size for f in Path(f".carry/hop-{k}").iterdir()) <= 1 << 20
+    merged = Path("merged")
+    merged.mkdir()
+    for k in (1, 2, 3):
+        for f in Path(f".carry/hop-{k}").iterdir():
+            shutil.copy(f, merged / f.name)
+    assert read_pack(merged).sha256() == read_pack("pack").sha256()
+
+    assert main(["datasets", "pack", "hopper.hdf5", "--out", "pack2", "--carry-dirs", "c-", "--part-mib", "2",
+                 "--carry-mib", "1"]) == 2
+    assert "could not be carried" in capsys.readouterr().err
+    assert main(["datasets", "pack", "hopper.hdf5", "--out", "pack2", "--carry-mib", "1"]) == 2
+    assert "--carry-mib needs --carry-dirs" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------------- generated ids
+
+
+GENERATED = "yoeo-gen/hopper/packtest-v0"
+
+
+def pack_recipe(manifest, *, size, seed, device, progress, work_dir) -> EpisodeDataset:
+    """A recipe for ``test_cli_pack_of_a_generated_dataset``: the flat test dataset cut to ``size``."""
+    data = flat_dataset(seed)
+    return EpisodeDataset(data.episodes[:2], env_id="Hopper-v5", dataset_id=manifest.dataset_id)
+
+
+def test_cli_pack_of_a_generated_dataset_checks_its_sha256(tmp_path, capsys, monkeypatch):
+    from evaluation.reference import D4RL_REFERENCES
+    from yoeo_policies.generation import (BehaviourPolicy, DatasetManifest, generate_dataset, load_manifest,
+                                          register_recipe, save_manifest, unregister_recipe)
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    register_recipe("testing.pack", "test_data_pack:pack_recipe", replace=True)
+    try:
+        manifests = tmp_path / "manifests"
+        manifest = DatasetManifest(
+            dataset_id=GENERATED, family="testing", env_id="Hopper-v5", recipe="testing.pack",
+            description="two episodes for the pack tests",
+            behaviour_policy=BehaviourPolicy(description="random numbers", source="tests/test_data_pack.py"),
+            seed=0, target_transitions=87, params={}, reference=D4RL_REFERENCES["Hopper-v5"].to_dict())
+        save_manifest(manifest, manifests / "testing" / "hopper-packtest-v0.json")
+        generate_dataset(GENERATED, manifests=manifests, work_dir=tmp_path / "work", progress=False)
+        sha = load_manifest(manifests / "testing" / "hopper-packtest-v0.json").generated.sha256
+
+        args = ["datasets", "pack", GENERATED, "--out", str(tmp_path / "pack"), "--manifests", str(manifests)]
+        assert main(args) == 0
+        assert f"sha256 {sha}" in capsys.readouterr().out
+        assert read_pack(tmp_path / "pack").sha256() == sha
+
+        path = manifests / "testing" / "hopper-packtest-v0.json"
+        record = json.loads(path.read_text())
+        record["generated"]["sha256"] = "0" * 64
+        path.write_text(json.dumps(record))
+        assert main([*args[:3], "--out", str(tmp_path / "pack2"), *args[5:]]) == 2
+        assert "sha256" in capsys.readouterr().err and not (tmp_path / "pack2").exists()
+    finally:
+        unregister_recipe("testing.pack")
