@@ -7,10 +7,10 @@ from typing import Any, Callable, Mapping, Sequence
 
 import torch
 
-from evaluation.policy import PolicyAdapter, probe
+from evaluation.policy import PolicyAdapter, observation_layout, probe
 from evaluation.reference import D4RL_REFERENCES, ReferenceScore, dataset_references
 from evaluation.results import EvaluationResult, format_table
-from evaluation.tasks import get_task
+from evaluation.tasks import get_task, task_class
 from evaluation.tasks.base import Task, WarpSizes
 
 BACKENDS = ("auto", "warp", "gymnasium")
@@ -29,6 +29,78 @@ def resolve_backend(backend: str) -> str:
     return "warp" if default_warp_device().startswith("cuda") else "gymnasium"
 
 
+def policy_task_kwargs(policy: Any, task: str | type[Task]) -> tuple[dict[str, Any], str] | None:
+    """The env keyword arguments a policy was trained under, and where they were found, or ``None``.
+
+    Looked for, in order: ``policy.env_kwargs``; ``env_kwargs`` in ``policy.metadata`` (a mapping, or
+    the ``extra`` mapping of a checkpoint's metadata); ``policy.dataset.metadata["env_kwargs"]`` (our
+    generated datasets record it); then the policy's ``Dict`` observation layout
+    (:func:`evaluation.policy.observation_layout`; kitchen: the tasks under ``achieved_goal``). Only the
+    keyword arguments the task takes (``Task.env_kwarg_names``) are kept.
+    """
+    cls = task_class(task) if isinstance(task, str) else task
+    if not cls.env_kwarg_names:
+        return None
+    metadata = getattr(policy, "metadata", None)
+    extra = metadata if isinstance(metadata, Mapping) else getattr(metadata, "extra", None)
+    dataset_meta = getattr(getattr(policy, "dataset", None), "metadata", None)
+    candidates = [
+        (getattr(policy, "env_kwargs", None), "its env_kwargs"),
+        (extra.get("env_kwargs") if isinstance(extra, Mapping) else None, "its metadata"),
+        (dataset_meta.get("env_kwargs") if isinstance(dataset_meta, Mapping) else None, "its dataset's metadata"),
+    ]
+    for declared, where in candidates:
+        if isinstance(declared, Mapping):
+            kept = {key: declared[key] for key in cls.env_kwarg_names if key in declared}
+            if kept:
+                return kept, where
+    layout = observation_layout(policy)
+    if layout is not None:
+        inferred = cls.env_kwargs_for_observation(layout.leaves)
+        if inferred:
+            return inferred, f"its Dict observation layout, read from its {layout.source}"
+    return None
+
+
+def choose_task(
+    task: str | Task,
+    task_kwargs: Mapping[str, Any] | None,
+    policies: Sequence[tuple[str, Any]] = (),
+) -> tuple[Task, list[str]]:
+    """The task to evaluate on, and notes on how its env keyword arguments were chosen.
+
+    A ``Task`` instance is used as it is; a name with ``task_kwargs`` builds the task with them;
+    a name without them takes the env keyword arguments the policies were trained under
+    (:func:`policy_task_kwargs`; they must agree), else the task's defaults (kitchen: D4RL's four tasks).
+
+    Raises:
+        ValueError: ``task_kwargs`` with a ``Task`` instance, keyword arguments the task does not take,
+            or policies trained under different env keyword arguments.
+    """
+    if isinstance(task, Task) or task_kwargs is not None:
+        chosen = get_task(task, **dict(task_kwargs or {}))
+        notes = []
+        for name, policy in policies:
+            declared = policy_task_kwargs(policy, type(chosen))
+            if declared is not None and type(chosen)(**declared[0]).config_key() != chosen.config_key():
+                notes.append(f"policy {name!r} was trained with {declared[0]} ({declared[1]}); evaluated on "
+                             f"{chosen.label}")
+        return chosen, notes
+    cls = task_class(task)
+    found = [(name, policy_task_kwargs(policy, cls)) for name, policy in policies]
+    found = [(name, declared) for name, declared in found if declared is not None]
+    if not found:
+        return cls(), []
+    tasks = [(name, declared, cls(**declared[0])) for name, declared in found]
+    keys = {t.config_key() for _, _, t in tasks}
+    if len(keys) > 1:
+        listing = "; ".join(f"{name!r}: {declared[0]} ({declared[1]})" for name, declared, _ in tasks)
+        raise ValueError(f"the policies were trained under different {cls.env_id} settings ({listing}); evaluate "
+                         "them separately, or pass task_kwargs to evaluate all on one")
+    name, declared, chosen = tasks[0]
+    return chosen, [f"{cls.env_id} env kwargs {declared[0]} taken from policy {name!r} ({declared[1]})"]
+
+
 def evaluate(
     policy: Any,
     task: str | Task,
@@ -38,7 +110,7 @@ def evaluate(
     **options: Any,
 ) -> EvaluationResult:
     """Evaluate one policy for ``episodes`` episodes; episode ``i`` starts from
-    ``gym.make(task).reset(seed=seed + i)``. See :func:`evaluate_many` for ``options``."""
+    ``gym.make(task, **task_kwargs).reset(seed=seed + i)``. See :func:`evaluate_many` for ``options``."""
     return evaluate_many([policy], task, episodes=episodes, backend=backend, seed=seed, **options)[0]
 
 
@@ -49,6 +121,7 @@ def evaluate_many(
     backend: str = "auto",
     seed: int = 0,
     *,
+    task_kwargs: Mapping[str, Any] | None = None,
     device: str | None = None,
     progress: bool = True,
     output: str | os.PathLike[str] | None = None,
@@ -70,6 +143,12 @@ def evaluate_many(
         policies: objects with ``act(obs_batch)`` (or plain callables); a mapping names them.
         task: Gymnasium id (``"Hopper-v5"``), short name (``"hopper"``) or a ``Task``.
         episodes: episodes per policy (>= 1).
+        task_kwargs: the env's ``gym.make`` keyword arguments (with a task name), e.g.
+            ``{"tasks_to_complete": [...]}`` for ``FrankaKitchen-v1``. Without them the policies' own
+            (their metadata, their dataset's, or their ``Dict`` observation layout; see
+            :func:`choose_task`), else the task's defaults: for kitchen D4RL's four tasks (microwave,
+            kettle, light switch, slide cabinet), the env its D4RL score counts. Other kitchen task sets
+            get no D4RL score (``EvaluationResult.not_applicable`` and a note say why).
         backend: ``"warp"``, ``"gymnasium"`` or ``"auto"`` (warp on CUDA, otherwise gymnasium).
         seed: episode ``i`` resets with ``seed + i``.
         device: Warp device for the ``warp`` backend (default: CUDA when available, else CPU).
@@ -97,13 +176,17 @@ def evaluate_many(
     if max_episode_steps is not None and max_episode_steps < 1:
         raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps!r}")
     backend = resolve_backend(backend)
-    task = get_task(task)
     named = _named_policies(policies)
+    task, task_notes = choose_task(task, task_kwargs, named)
     adapters = [PolicyAdapter(p, name) for name, p in named]
     for adapter in adapters:
         adapter.check_spaces(task)
 
-    refs_common = [D4RL_REFERENCES[task.env_id]] if task.env_id in D4RL_REFERENCES else []
+    not_applicable: dict[str, str] = {}
+    d4rl_reason = task.d4rl_inapplicable_reason() if task.env_id in D4RL_REFERENCES else None
+    if d4rl_reason is not None:
+        not_applicable["d4rl"] = d4rl_reason
+    refs_common = [D4RL_REFERENCES[task.env_id]] if task.env_id in D4RL_REFERENCES and d4rl_reason is None else []
     refs_common += list(references)
     refs_per_policy = [refs_common + dataset_references(p) for _, p in named]
     horizon_refs = [r for refs in refs_per_policy for r in refs if r.episode_steps]
@@ -137,7 +220,8 @@ def evaluate_many(
         )
         where = f"cpu ({config['num_envs']} {'processes' if vectorization == 'async' else 'envs in-process'})"
 
-    notes = []
+    notes = list(task_notes)
+    notes += [f"{name} score not applicable: {reason}" for name, reason in not_applicable.items()]
     if steps != task.max_episode_steps:
         notes.append(f"episode limit {steps} instead of {task.env_id}'s {task.max_episode_steps}: "
                      "scores are not comparable with the references")
@@ -148,6 +232,7 @@ def evaluate_many(
             task=task.env_id, policy=name, backend=backend, device=where, seed=seed,
             max_episode_steps=steps, records=recs, references=refs, timing=timing,
             packed_policies=len(adapters), config=config, notes=notes,
+            env_kwargs=dict(task.make_kwargs), not_applicable=dict(not_applicable),
         )
         for (name, _), recs, refs in zip(named, records, refs_per_policy)
     ]

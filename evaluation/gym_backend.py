@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 import os
 import time
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import gymnasium as gym
 import mujoco
@@ -45,10 +45,17 @@ class EvalInfo(gym.Wrapper):
         info = dict(info)
         info["eval_success"] = bool(self._task.info_success(info))
         info["eval_nonfinite"] = bool(
-            self._counts(_NONFINITE_WARNINGS) > bad or not np.isfinite(obs).all() or not np.isfinite(reward)
+            self._counts(_NONFINITE_WARNINGS) > bad or not _all_finite(obs) or not np.isfinite(reward)
         )
         info["eval_overflow"] = bool(self._counts(_OVERFLOW_WARNINGS) > full)
         return obs, reward, terminated, truncated, info
+
+
+def _all_finite(obs: Any) -> bool:
+    """Every number of a flat or (nested) dict observation is finite."""
+    if isinstance(obs, Mapping):
+        return all(_all_finite(value) for value in obs.values())
+    return bool(np.isfinite(obs).all())
 
 
 def make_eval_env(task: Task, max_episode_steps: int | None = None) -> gym.Env:
@@ -86,7 +93,8 @@ def run_gymnasium(
 
     Episode ``i`` is reset with ``reset(seed=seed + i)`` on whichever sub-env takes it; sub-envs
     pick up the next episode as soon as they finish one. ``on_progress(done_per_policy)`` is
-    called after every vector step.
+    called after every vector step. A policy that reads ``Dict`` observations gets the vector env's
+    batched ``Dict`` as it is; the others its flat part (``Task.flat_env_observation``).
     """
     num_envs = min(episodes, num_envs or os.cpu_count() or 1)
     start = time.perf_counter()
@@ -128,7 +136,7 @@ def _run_policy(
                disable=not progress, dynamic_ncols=True, leave=False)
     while len(records) < episodes:
         active = slot >= 0
-        actions = policy.act_numpy(obs)
+        actions = policy.act_numpy(obs if policy.reads_dict else task.flat_env_observation(obs))
         check_action_shape(actions, n_env, task.act_dim, policy.name, task)
         bad = active & ~np.isfinite(actions).all(axis=1)
         if bad.any():

@@ -1,13 +1,120 @@
-"""Adapting a policy (``act(obs_batch)`` or a plain callable) and checking it against a task."""
+"""Adapting a policy (``act(obs_batch)`` or a plain callable) and checking it against a task.
+
+Observations: a policy gets the task's flat observation (``Task.observation_space``; kitchen: the 59-number
+``"observation"`` entry) unless it reads ``Dict`` observations, i.e. its ``adapter`` is a ``dict_flatten``
+adapter (:class:`yoeo_policies.data.adapters.DictFlattenAdapter`, or its JSON) or, without one, its
+``observation_space`` is a ``gymnasium.spaces.Dict``. Such a policy gets the env's own ``Dict`` observation
+(nested dicts of batched arrays with the env's keys: NumPy from the ``gymnasium`` backend, torch tensors on
+the simulator's device from ``warp``), and its leaves must be exactly the env's (:func:`observation_layout`).
+"""
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Sequence
 
+import gymnasium as gym
 import numpy as np
 import torch
 
 from evaluation.tasks.base import Task
+
+Leaf = tuple[tuple[str, ...], tuple[int, ...]]
+"""``(key_path, shape)`` of one leaf of a (nested) ``Dict`` observation."""
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """The ``Dict`` observation leaves a policy reads.
+
+    Attributes:
+        leaves: ``(key_path, shape)`` pairs, e.g. ``(("achieved_goal", "kettle"), (7,))``.
+        strict: the policy refuses observations with leaves it does not read (``dict_flatten``'s
+            ``strict``); the env must then have exactly these leaves.
+        source: where the layout was read (``"adapter"`` or ``"observation_space"``).
+    """
+
+    leaves: tuple[Leaf, ...]
+    strict: bool = True
+    source: str = "adapter"
+
+    @property
+    def keys(self) -> list[str]:
+        """Leaf key paths joined with ``/``."""
+        return ["/".join(path) for path, _ in self.leaves]
+
+
+def space_leaves(space: gym.spaces.Dict) -> tuple[Leaf, ...]:
+    """``(key_path, shape)`` of every ``Box`` leaf of a nested ``Dict`` space, depth first, keys sorted."""
+    leaves: list[Leaf] = []
+
+    def visit(sub: gym.Space, path: tuple[str, ...]) -> None:
+        if isinstance(sub, gym.spaces.Dict):
+            for key in sorted(sub.spaces):
+                visit(sub.spaces[key], path + (str(key),))
+        else:
+            leaves.append((path, tuple(int(n) for n in (sub.shape or ()))))
+
+    visit(space, ())
+    return tuple(leaves)
+
+
+def observation_layout(policy: Any) -> ObservationLayout | None:
+    """The ``Dict`` layout ``policy`` reads, or ``None`` for a policy of flat observations.
+
+    Read from ``policy.adapter`` when it is a ``dict_flatten`` adapter (an object with ``to_json()`` or
+    its JSON mapping), else from ``policy.observation_space`` when it is a ``Dict``. The adapter wins
+    because it is what turns observations into the network's input.
+    """
+    adapter = getattr(policy, "adapter", None)
+    description: Any = adapter
+    if adapter is not None and not isinstance(adapter, Mapping) and callable(getattr(adapter, "to_json", None)):
+        description = adapter.to_json()
+    if isinstance(description, Mapping) and description.get("type") == "dict_flatten":
+        try:
+            leaves = tuple((tuple(str(k) for k in leaf["key"]), tuple(int(n) for n in leaf["shape"]))
+                           for leaf in description["leaves"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise PolicyMismatchError(f"the policy's dict_flatten adapter has malformed leaves: {exc}") from exc
+        return ObservationLayout(leaves, strict=bool(description.get("strict", True)), source="adapter")
+    space = getattr(policy, "observation_space", None)
+    if isinstance(space, gym.spaces.Dict):
+        return ObservationLayout(space_leaves(space), strict=True, source="observation_space")
+    return None
+
+
+def zero_observation(task: Task, batch: int, layout: ObservationLayout | None,
+                     device: torch.device | None) -> Any:
+    """Zero observations of ``batch`` worlds in the form the backends hand the policy: flat or the env's
+    ``Dict``; NumPy float64 (``device=None``, gymnasium) or float32 torch on ``device`` (warp)."""
+
+    def zeros(shape: Sequence[int]) -> Any:
+        if device is None:
+            return np.zeros((batch, *shape), dtype=np.float64)
+        return torch.zeros(batch, *shape, device=device)
+
+    if layout is None:
+        return zeros((task.obs_dim,))
+    out: dict[str, Any] = {}
+    for path, shape in space_leaves(task.env_observation_space):
+        node = out
+        for key in path[:-1]:
+            node = node.setdefault(key, {})
+        node[path[-1]] = zeros(shape)
+    return out
+
+
+def map_observation(obs: Any, fn: Callable[[Any], Any]) -> Any:
+    """``fn`` applied to every array of a flat or (nested) dict observation."""
+    if isinstance(obs, Mapping):
+        return {key: map_observation(value, fn) for key, value in obs.items()}
+    return fn(obs)
+
+
+def _first_leaf(obs: Any) -> Any:
+    while isinstance(obs, Mapping):
+        obs = next(iter(obs.values()))
+    return obs
 
 
 class PolicyMismatchError(ValueError):
@@ -23,7 +130,8 @@ class PolicyAdapter:
 
     The policy is any object with ``act(obs_batch)``, or a plain callable. It receives a torch tensor
     (on the simulator's device) from the ``warp`` backend and a NumPy array from the ``gymnasium``
-    backend; it may answer with either kind, which is converted to the caller's kind and device.
+    backend, or dicts of them when it reads ``Dict`` observations (:attr:`layout`); it may answer with
+    either kind, which is converted to the caller's kind and device.
     """
 
     def __init__(self, policy: Any, name: str) -> None:
@@ -36,11 +144,27 @@ class PolicyAdapter:
             raise TypeError(f"policy {name!r} has no act(obs_batch) method and is not callable")
         self.policy = policy
         self.name = name
+        self.layout: ObservationLayout | None = observation_layout(policy)
+        """The ``Dict`` observation leaves the policy reads; ``None``: it reads flat observations."""
+
+    @property
+    def reads_dict(self) -> bool:
+        """Whether the policy gets the env's ``Dict`` observations rather than the flat ones."""
+        return self.layout is not None
 
     def check_spaces(self, task: Task) -> None:
-        """Compare the policy's optional ``observation_space``/``action_space`` with the task's."""
-        for attr, expected in (("observation_space", task.observation_space),
-                               ("action_space", task.action_space)):
+        """Compare the policy's optional ``observation_space``/``action_space`` (or its ``Dict``
+        layout) with the task's.
+
+        Raises:
+            PolicyMismatchError: different shapes, action bounds or ``Dict`` leaves.
+        """
+        checks: list[tuple[str, Any]] = [("action_space", task.action_space)]
+        if self.layout is None:
+            checks.insert(0, ("observation_space", task.observation_space))
+        else:
+            self._check_layout(task)
+        for attr, expected in checks:
             declared = getattr(self.policy, attr, None)
             if declared is None:
                 continue
@@ -58,19 +182,50 @@ class PolicyAdapter:
                     f"but {task.env_id} has [{np.min(expected.low)}, {np.max(expected.high)}]"
                 )
 
-    def act_torch(self, obs: torch.Tensor) -> torch.Tensor:
-        """Actions for a torch batch, as a float tensor on ``obs``'s device."""
+    def _check_layout(self, task: Task) -> None:
+        assert self.layout is not None
+        layout = self.layout
+        if not task.has_dict_observation:
+            raise PolicyMismatchError(
+                f"policy {self.name!r} reads dict observations ({', '.join(layout.keys)}; from its "
+                f"{layout.source}), but {task.label} has flat observations of shape "
+                f"{tuple(task.observation_space.shape)}"
+            )
+        env = dict(space_leaves(task.env_observation_space))
+        mine = dict(layout.leaves)
+        missing = sorted("/".join(p) for p in mine if p not in env)
+        reshaped = sorted(f"{'/'.join(p)} {mine[p]} vs {env[p]}" for p in mine if p in env and env[p] != mine[p])
+        unread = sorted("/".join(p) for p in env if p not in mine) if layout.strict else []
+        if not (missing or reshaped or unread):
+            return
+        problems = []
+        if missing:
+            problems.append(f"the env has no {missing}")
+        if reshaped:
+            problems.append(f"shapes differ: {reshaped}")
+        if unread:
+            problems.append(f"the policy does not read {unread}")
+        fits = type(task).env_kwargs_for_observation(layout.leaves)
+        hint = f"; the policy's layout is the env's with task_kwargs={fits}" if fits else ""
+        raise PolicyMismatchError(
+            f"policy {self.name!r} reads dict observations (from its {layout.source}) that {task.label} does not "
+            f"give: {'; '.join(problems)}{hint}"
+        )
+
+    def act_torch(self, obs: torch.Tensor | Mapping[str, Any]) -> torch.Tensor:
+        """Actions for a torch batch (or a dict of them), as a float tensor on the observations' device."""
+        device = _first_leaf(obs).device
         with torch.no_grad():
             out = self._act(obs)
         if isinstance(out, torch.Tensor):
             out = out.detach()
         else:
             out = torch.as_tensor(np.asarray(out))
-        out = out.to(device=obs.device)
+        out = out.to(device=device)
         return out if out.is_floating_point() else out.to(torch.float32)
 
-    def act_numpy(self, obs: np.ndarray) -> np.ndarray:
-        """Actions for a NumPy batch, as a NumPy float array."""
+    def act_numpy(self, obs: np.ndarray | Mapping[str, Any]) -> np.ndarray:
+        """Actions for a NumPy batch (or a dict of them), as a NumPy float array."""
         with torch.no_grad():
             out = self._act(obs)
         if isinstance(out, torch.Tensor):
@@ -99,12 +254,14 @@ def nonfinite_action_error(policy: str, task: Task, step: int, episodes: list[in
 
 
 def probe(adapter: PolicyAdapter, task: Task, batch: int, device: torch.device | None) -> None:
-    """Call the policy once on zero observations to refuse bad output before any simulation."""
+    """Call the policy once on zero observations (flat or ``Dict``, as it will get them) to refuse bad
+    output before any simulation."""
+    zeros = zero_observation(task, batch, adapter.layout, device)
     if device is None:
-        actions: Any = adapter.act_numpy(np.zeros((batch, task.obs_dim), dtype=np.float64))
+        actions: Any = adapter.act_numpy(zeros)
         finite = bool(np.isfinite(actions).all()) if actions.shape == (batch, task.act_dim) else True
     else:
-        actions = adapter.act_torch(torch.zeros(batch, task.obs_dim, device=device))
+        actions = adapter.act_torch(zeros)
         finite = bool(torch.isfinite(actions).all()) if tuple(actions.shape) == (batch, task.act_dim) else True
     check_action_shape(actions, batch, task.act_dim, adapter.name, task)
     if not finite:

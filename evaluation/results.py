@@ -142,6 +142,9 @@ class EvaluationResult:
         config: backend details (graph capture, worlds, worker processes, ...).
         versions: package versions.
         notes: anything a reader must know to compare the numbers.
+        env_kwargs: the env's ``gym.make`` keyword arguments (kitchen: ``tasks_to_complete``).
+        not_applicable: references whose normalisation does not apply to this evaluation, with the
+            reason (kitchen with tasks other than D4RL's four: ``{"d4rl": ...}``); they have no score.
     """
 
     task: str
@@ -157,6 +160,15 @@ class EvaluationResult:
     config: dict[str, Any] = field(default_factory=dict)
     versions: dict[str, str] = field(default_factory=package_versions)
     notes: list[str] = field(default_factory=list)
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    not_applicable: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def task_label(self) -> str:
+        """The task id with its env keyword arguments, when it has any."""
+        if not self.env_kwargs:
+            return self.task
+        return f"{self.task} ({', '.join(f'{k}={v!r}' for k, v in self.env_kwargs.items())})"
 
     @property
     def summary(self) -> dict[str, Any]:
@@ -164,13 +176,24 @@ class EvaluationResult:
         return summarise(self.records, self.references)
 
     def score(self, reference: str = "d4rl") -> float:
-        """Mean normalised score under the named reference."""
-        return float(self.summary["scores"][reference]["mean"])
+        """Mean normalised score under the named reference.
+
+        Raises:
+            ValueError: the reference does not apply to this evaluation (:attr:`not_applicable`).
+            KeyError: no reference of that name.
+        """
+        if reference in self.not_applicable:
+            raise ValueError(f"no {reference} score for this evaluation: {self.not_applicable[reference]}")
+        scores = self.summary["scores"]
+        if reference not in scores:
+            raise KeyError(f"no reference {reference!r} in this evaluation; it has {sorted(scores)}")
+        return float(scores[reference]["mean"])
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON-serialisable form (finite floats only)."""
         return {
             "task": self.task,
+            "env_kwargs": dict(self.env_kwargs),
             "policy": self.policy,
             "backend": self.backend,
             "device": self.device,
@@ -181,6 +204,7 @@ class EvaluationResult:
             "config": dict(self.config),
             "versions": dict(self.versions),
             "notes": list(self.notes),
+            "scores_not_applicable": dict(self.not_applicable),
             "summary": self.summary,
             "episodes": [r.to_dict(self.references) for r in self.records],
         }
@@ -210,7 +234,7 @@ def format_table(results: Sequence[EvaluationResult]) -> str:
     ref_names = [ref.name for ref in first.references]
     timing = first.timing
     lines = [
-        f"{first.task}  backend={first.backend}  device={first.device}  episodes={len(first.records)}  "
+        f"{first.task_label}  backend={first.backend}  device={first.device}  episodes={len(first.records)}  "
         f"seed={first.seed}  max_steps={first.max_episode_steps}",
         f"time: init {timing.get('init_s', 0.0):.2f} s, run {timing.get('run_s', 0.0):.2f} s"
         + (f" (shared by {first.packed_policies} packed policies)" if first.packed_policies > 1 else ""),

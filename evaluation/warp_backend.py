@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from evaluation.policy import PolicyAdapter, check_action_shape, nonfinite_action_error
+from evaluation.policy import PolicyAdapter, check_action_shape, map_observation, nonfinite_action_error
 from evaluation.reference import ReferenceScore
 from evaluation.results import EpisodeRecord
 from evaluation.tasks.base import Task, WarpSizes
@@ -25,7 +25,8 @@ class WarpRollout:
 
     Finished worlds are frozen; the loop ends when every world is done. Construction uploads the
     model and compiles/captures the physics (``init_seconds``); :meth:`reset` then :meth:`run` do
-    the evaluation.
+    the evaluation. Policies that read ``Dict`` observations (``PolicyAdapter.reads_dict``) get the
+    env's ``Dict`` (torch tensors on the device), the others the flat observation.
     """
 
     def __init__(
@@ -44,7 +45,8 @@ class WarpRollout:
         self.episodes = int(episodes)
         self.references = [ref for ref in references if ref.episode_steps]
         self.env = WarpBatchEnv(task, len(self.policies) * self.episodes, device=device, graph=graph,
-                                sizes=sizes, max_episode_steps=max_episode_steps)
+                                sizes=sizes, max_episode_steps=max_episode_steps,
+                                dict_observations=any(p.reads_dict for p in self.policies))
         self.seed = 0
 
     @property
@@ -86,7 +88,7 @@ class WarpRollout:
         nonfinite = torch.zeros(w, dtype=torch.bool, device=dev)
         overflow = torch.zeros(w, dtype=torch.int32, device=dev)
         actions = torch.zeros(w, task.act_dim, dtype=torch.float32, device=dev)
-        obs = env.obs
+        obs, obs_dict = env.obs, env.obs_dict
 
         bar = tqdm(total=env.max_episode_steps, unit="step", desc=task.env_id, disable=not progress,
                    dynamic_ncols=True, leave=False)
@@ -107,7 +109,9 @@ class WarpRollout:
                 if n_active == 0:
                     break
             for k, policy in enumerate(self.policies):
-                chunk = policy.act_torch(obs[k * n:(k + 1) * n])
+                rows = slice(k * n, (k + 1) * n)
+                chunk = policy.act_torch(map_observation(obs_dict, lambda x, rows=rows: x[rows]) if policy.reads_dict
+                                         else obs[rows])
                 check_action_shape(chunk, n, task.act_dim, policy.name, task)
                 actions[k * n:(k + 1) * n] = chunk
             bad = active & ~torch.isfinite(actions).all(dim=1)
@@ -127,7 +131,7 @@ class WarpRollout:
             nonfinite |= out.nonfinite
             overflow |= out.overflow
             done |= out.terminated | out.truncated | out.nonfinite
-            obs = out.obs
+            obs, obs_dict = out.obs, out.obs_dict
             step += 1
             bar.set_postfix_str(f"episodes done {w - n_active}/{w}", refresh=False)
             bar.update(1)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import time
 from dataclasses import dataclass
-from typing import Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -64,6 +64,8 @@ class StepOutput:
         nonfinite: ``(nworld,)`` the world's state, observation or reward went NaN/inf this step;
             its physics state was put back to the one before the step.
         overflow: ``(nworld,)`` int32 MuJoCo Warp overflow bitmask raised during this step.
+        obs_dict: the env's ``Dict`` observation after the step (nested dicts of ``(nworld, ...)``
+            tensors, ``obs`` as its flat part) when the env keeps them (``dict_observations``), else ``None``.
     """
 
     obs: torch.Tensor
@@ -73,6 +75,7 @@ class StepOutput:
     success: torch.Tensor
     nonfinite: torch.Tensor
     overflow: torch.Tensor
+    obs_dict: dict[str, Any] | None = None
 
 
 class WarpBatchEnv:
@@ -95,6 +98,8 @@ class WarpBatchEnv:
             and float32 run-to-run differences remain either way. The CPU device is deterministic.
         sizes: contact/constraint buffer sizes; defaults to ``task.warp_sizes``.
         max_episode_steps: truncation limit; defaults to the task's (Gymnasium's ``TimeLimit``).
+        dict_observations: also keep the env's ``Dict`` observation of every world (:attr:`obs_dict`,
+            ``StepOutput.obs_dict``; tasks with a ``Dict`` observation space only, e.g. kitchen).
     """
 
     def __init__(
@@ -106,9 +111,13 @@ class WarpBatchEnv:
         deterministic: bool = False,
         sizes: WarpSizes | None = None,
         max_episode_steps: int | None = None,
+        dict_observations: bool = False,
     ) -> None:
         if nworld < 1:
             raise ValueError(f"nworld must be >= 1, got {nworld}")
+        if dict_observations and not task.has_dict_observation:
+            raise ValueError(f"{task.label} has {type(task.env_observation_space).__name__} observations, "
+                             "not a Dict: dict_observations needs a task like FrankaKitchen-v1")
         t_start = time.perf_counter()
         wp, mjw = _import_warp()
         self.task = task
@@ -154,6 +163,9 @@ class WarpBatchEnv:
         self.state: TaskState = {}
         self.t = torch.zeros(self.nworld, dtype=torch.int64, device=self.device)
         self.obs = torch.zeros(self.nworld, task.obs_dim, dtype=torch.float32, device=self.device)
+        self.dict_observations = bool(dict_observations)
+        self.obs_dict: dict[str, Any] | None = None
+        """The env's ``Dict`` observation of every world (with ``dict_observations``; set by ``reset``)."""
         self.init_seconds = time.perf_counter() - t_start
 
     # ---- device scope --------------------------------------------------------------------------
@@ -268,7 +280,13 @@ class WarpBatchEnv:
             self.t[index] = 0
             obs = self.task.observation(self.sim, self.state, self.t).to(torch.float32)
             self.obs = torch.where(reset[:, None], obs, self.obs)
+            self._update_obs_dict()
         return self.obs
+
+    def _update_obs_dict(self) -> None:
+        """Rebuild :attr:`obs_dict` around :attr:`obs` from the current (restored) simulator state."""
+        if self.dict_observations:
+            self.obs_dict = self.task.observation_dict(self.sim, self.state, self.t, self.obs)
 
     def _mask_to_worlds(self, mask: torch.Tensor | np.ndarray | None) -> list[int]:
         if mask is None:
@@ -326,6 +344,8 @@ class WarpBatchEnv:
             self.state = _where_state(active, tr.state, self.state)
             self.obs = torch.where((active & ~nonfinite)[:, None], obs, self.obs)
             self.t = t_next
+            # Frozen and non-finite worlds were restored above, so their Dict entries stay as they were.
+            self._update_obs_dict()
             return StepOutput(
                 obs=self.obs,
                 reward=torch.where(active, reward, torch.zeros_like(reward)),
@@ -334,6 +354,7 @@ class WarpBatchEnv:
                 success=tr.success & active,
                 nonfinite=nonfinite,
                 overflow=torch.where(active, self._overflow, torch.zeros_like(self._overflow)),
+                obs_dict=self.obs_dict,
             )
 
     def capacity_overflow(self, bits: torch.Tensor) -> torch.Tensor:

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from evaluation.tasks.base import Sim
-from evaluation.tasks.kitchen import KITCHEN_TASKS, FrankaKitchen
+from evaluation.tasks.kitchen import D4RL_KITCHEN_TASKS, KITCHEN_TASKS, FrankaKitchen
 
 gym.register_envs(gymnasium_robotics)
 
@@ -26,9 +26,40 @@ def test_noise_stream_equals_sequential_draws() -> None:
     np.testing.assert_array_equal(a, np.stack(b))
 
 
-@pytest.mark.parametrize("seed", [0, 7])
-def test_kitchen_formulas_match_gym(seed: int) -> None:
+def _assert_dict_obs_equal(ours: dict, theirs: dict) -> None:
+    """Same nested keys in the same order, and the same float64 values (world 0 of ours)."""
+    assert list(ours) == list(theirs)
+    for key, value in theirs.items():
+        if isinstance(value, dict):
+            _assert_dict_obs_equal(ours[key], value)
+        else:
+            np.testing.assert_array_equal(ours[key][0].numpy(), value)
+
+
+def test_default_is_the_d4rl_four_task_env() -> None:
     task = FrankaKitchen()
+    assert task.make_kwargs == {"tasks_to_complete": ["microwave", "kettle", "light switch", "slide cabinet"]}
+    assert list(D4RL_KITCHEN_TASKS) == task.make_kwargs["tasks_to_complete"]
+    from yoeo_policies.compat import patch_gymnasium_robotics_kitchen
+
+    patch_gymnasium_robotics_kitchen()
+    reference = gym.make("FrankaKitchen-v1", tasks_to_complete=list(D4RL_KITCHEN_TASKS))
+    assert task.env_observation_space == reference.observation_space
+    assert sorted(task.env_observation_space["achieved_goal"].spaces) == sorted(D4RL_KITCHEN_TASKS)
+    assert gym.spaces.flatdim(task.env_observation_space) == 81
+    assert task.d4rl_inapplicable_reason() is None
+    assert FrankaKitchen(list(reversed(D4RL_KITCHEN_TASKS))).d4rl_inapplicable_reason() is None
+    assert "D4RL" in FrankaKitchen(KITCHEN_TASKS).d4rl_inapplicable_reason()
+    assert "D4RL" in FrankaKitchen(["microwave", "kettle"]).d4rl_inapplicable_reason()
+    for bad in (["dishwasher"], [], "microwave"):
+        with pytest.raises(ValueError):
+            FrankaKitchen(tasks_to_complete=bad)
+
+
+@pytest.mark.parametrize("tasks", [None, KITCHEN_TASKS, ("kettle", "microwave")], ids=["d4rl4", "all7", "two"])
+@pytest.mark.parametrize("seed", [0, 7])
+def test_kitchen_formulas_match_gym(seed: int, tasks) -> None:
+    task = FrankaKitchen(tasks)
     env = task.make_env()
     unwrapped = env.unwrapped
     sim = Sim.from_mujoco(unwrapped.model, unwrapped.data)
@@ -41,7 +72,10 @@ def test_kitchen_formulas_match_gym(seed: int) -> None:
     np.testing.assert_array_equal(sample.qvel, unwrapped.data.qvel)
     state = _initial_state(task, sim, sample)
     t = torch.zeros(1, dtype=torch.int64)
-    np.testing.assert_array_equal(task.observation(sim, state, t)[0].numpy(), obs["observation"])
+    flat = task.observation(sim, state, t)
+    np.testing.assert_array_equal(flat[0].numpy(), obs["observation"])
+    _assert_dict_obs_equal(task.observation_dict(sim, state, t, flat), obs)
+    np.testing.assert_array_equal(task.flat_env_observation(obs), obs["observation"])
 
     rng = np.random.default_rng(seed + 100)
     for _ in range(30):
@@ -53,7 +87,9 @@ def test_kitchen_formulas_match_gym(seed: int) -> None:
         t = t + 1
         tr = task.transition(sim, act, {}, state, t)
         state = tr.state
-        np.testing.assert_array_equal(task.observation(sim, state, t)[0].numpy(), obs["observation"])
+        flat = task.observation(sim, state, t)
+        np.testing.assert_array_equal(flat[0].numpy(), obs["observation"])
+        _assert_dict_obs_equal(task.observation_dict(sim, state, t, flat), obs)
         assert tr.reward[0].item() == reward
         assert bool(tr.terminated[0]) == terminated
         remaining = {name for name, r in zip(KITCHEN_TASKS, state["remaining"][0].tolist()) if r}
@@ -95,3 +131,27 @@ def test_kitchen_reward_masks_and_termination() -> None:
     assert completed == {"microwave", "slide cabinet"}
     with pytest.raises(ValueError):
         FrankaKitchen(tasks_to_complete=["dishwasher"])
+
+
+def test_default_env_rewards_only_the_four_d4rl_tasks() -> None:
+    """With every one of the seven tasks at its goal, the default env pays 4 (D4RL's four) and terminates, as
+    gym.make(..., tasks_to_complete=[those four]) does; the other three tasks alone pay nothing."""
+    for forced, expected in ((KITCHEN_TASKS, 4.0), (("bottom burner", "top burner", "hinge cabinet"), 0.0)):
+        task = FrankaKitchen()
+        env = task.make_env()
+        unwrapped = env.unwrapped
+        sim = Sim.from_mujoco(unwrapped.model, unwrapped.data)
+        env.reset(seed=2)
+        state = _initial_state(task, sim, task.reset_model(np.random.default_rng(2)))
+        t = torch.zeros(1, dtype=torch.int64)
+        for name in forced:
+            _forced_task_state(env, name)
+        zero = np.zeros(9)
+        task.action_to_ctrl(torch.from_numpy(zero)[None], sim, state, t)
+        _, reward, terminated, _, info = env.step(zero)
+        tr = task.transition(sim, torch.from_numpy(zero)[None], {}, state, t + 1)
+        assert reward == expected == tr.reward[0].item()
+        assert terminated == bool(tr.terminated[0]) == (expected == 4.0) == bool(tr.success[0])
+        assert set(info["step_task_completions"]) <= set(D4RL_KITCHEN_TASKS)
+        completed = {n for n, c in zip(KITCHEN_TASKS, tr.state["completed"][0].tolist()) if c}
+        assert completed == (set(D4RL_KITCHEN_TASKS) if expected else set())

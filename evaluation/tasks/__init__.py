@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import importlib
 from functools import cache
+from typing import Any
 
 from evaluation.reference import D4RL_REFERENCES
 from evaluation.tasks.base import ResetSample, Sim, Task, TaskState, Transition, WarpSizes
 
 __all__ = [
     "ResetSample", "Sim", "Task", "TaskState", "Transition", "WarpSizes",
-    "TASKS", "ALIASES", "UnknownTaskError", "get_task", "known_tasks", "resolve_task_id",
+    "TASKS", "ALIASES", "UnknownTaskError", "get_task", "known_tasks", "resolve_task_id", "task_class",
 ]
 
 TASKS: dict[str, str] = {
@@ -76,10 +77,31 @@ def _task_class(task_id: str) -> type[Task]:
     return getattr(module, class_name)
 
 
-def get_task(task: str | Task) -> Task:
-    """The task for a name (Gymnasium id or alias) or a :class:`Task` instance passed through."""
+def task_class(task: str) -> type[Task]:
+    """The :class:`Task` subclass for a name (Gymnasium id or alias)."""
+    return _task_class(resolve_task_id(task))
+
+
+def get_task(task: str | Task, **kwargs: Any) -> Task:
+    """The task for a name (Gymnasium id or alias) or a :class:`Task` instance passed through.
+
+    ``kwargs`` are the env's ``gym.make`` keyword arguments the task takes (``Task.env_kwarg_names``,
+    e.g. ``get_task("kitchen", tasks_to_complete=["microwave", "kettle"])``).
+
+    Raises:
+        UnknownTaskError: an unknown name.
+        ValueError: keyword arguments the task does not take, or with a ``Task`` instance.
+    """
     if isinstance(task, Task):
+        if kwargs:
+            raise ValueError(f"task keyword arguments {sorted(kwargs)} need a task name, not a {type(task).__name__} "
+                             "instance (configure the instance instead)")
         return task
     if not isinstance(task, str):
         raise TypeError(f"task must be a task name or a Task, got {type(task).__name__}")
-    return _task_class(resolve_task_id(task))()
+    cls = task_class(task)
+    unknown = sorted(set(kwargs) - set(cls.env_kwarg_names))
+    if unknown:
+        takes = f"takes only {list(cls.env_kwarg_names)}" if cls.env_kwarg_names else "takes none"
+        raise ValueError(f"task {cls.env_id} does not take keyword argument(s) {unknown}; it {takes}")
+    return cls(**kwargs)

@@ -49,7 +49,7 @@ from __future__ import annotations
 import abc
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any, ClassVar, Mapping
+from typing import Any, ClassVar, Mapping, Sequence
 
 import gymnasium as gym
 import mujoco
@@ -192,7 +192,10 @@ class Task(abc.ABC):
     Class attributes:
         env_id: the Gymnasium id this task reproduces.
         max_episode_steps: ``TimeLimit`` of ``gym.make(env_id)``; ``truncated = t >= max_episode_steps``.
-        make_kwargs: keyword arguments for ``gym.make`` (e.g. kitchen ``tasks_to_complete``).
+        make_kwargs: keyword arguments for ``gym.make`` (e.g. kitchen ``tasks_to_complete``); set per
+            instance by tasks that take constructor arguments.
+        env_kwarg_names: the ``gym.make`` keyword arguments the task's constructor accepts (the
+            ``task_kwargs`` of :func:`evaluation.evaluate`); empty for tasks that take none.
         batched_model_fields: MuJoCo Warp ``Model`` fields edited per world at reset.
         warp_sizes: contact/constraint buffer sizes for MuJoCo Warp.
     """
@@ -200,6 +203,7 @@ class Task(abc.ABC):
     env_id: ClassVar[str]
     max_episode_steps: ClassVar[int]
     make_kwargs: ClassVar[Mapping[str, Any]] = {}
+    env_kwarg_names: ClassVar[tuple[str, ...]] = ()
     batched_model_fields: ClassVar[tuple[str, ...]] = ()
     warp_sizes: ClassVar[WarpSizes] = WarpSizes()
 
@@ -236,9 +240,49 @@ class Task(abc.ABC):
         return self.mj_model.opt.timestep * self.frame_skip
 
     @property
+    def label(self) -> str:
+        """The env id with the ``gym.make`` keyword arguments, e.g. ``FrankaKitchen-v1 (tasks_to_complete=[...])``."""
+        if not self.make_kwargs:
+            return self.env_id
+        args = ", ".join(f"{key}={value!r}" for key, value in self.make_kwargs.items())
+        return f"{self.env_id} ({args})"
+
+    def config_key(self) -> Any:
+        """A hashable value that is equal for two instances that build the same environment."""
+        return ()
+
+    @property
     def observation_space(self) -> gym.spaces.Box:
-        """The env's single observation space."""
+        """The flat observation space the task's :meth:`observation` produces (the env's own space
+        for Box envs; kitchen: the ``"observation"`` entry of its ``Dict``)."""
         return self.reference_env.observation_space
+
+    @property
+    def env_observation_space(self) -> gym.Space:
+        """The env's own observation space, exactly as ``gym.make`` builds it (kitchen: a ``Dict``)."""
+        return self.reference_env.observation_space
+
+    @property
+    def has_dict_observation(self) -> bool:
+        """Whether the env's own observations are a ``Dict`` (see :meth:`observation_dict`)."""
+        return isinstance(self.env_observation_space, gym.spaces.Dict)
+
+    def flat_env_observation(self, observation: Any) -> Any:
+        """The flat part (:attr:`observation_space`) of an observation the Gymnasium env returned,
+        one or a vector env's batch; the observation itself for Box envs."""
+        return observation
+
+    @classmethod
+    def env_kwargs_for_observation(cls, leaves: Sequence[tuple[tuple[str, ...], tuple[int, ...]]]) -> dict[str, Any]:
+        """The ``gym.make`` keyword arguments under which the env's ``Dict`` observation has these
+        ``(key_path, shape)`` leaves (e.g. kitchen: the tasks named under ``achieved_goal``); ``{}``
+        when the leaves say nothing about them (the default)."""
+        return {}
+
+    def d4rl_inapplicable_reason(self) -> str | None:
+        """Why D4RL's normalised score does not apply to this configuration of the env (``None``: it
+        applies, or the task has no D4RL reference)."""
+        return None
 
     @property
     def action_space(self) -> gym.spaces.Box:
@@ -300,6 +344,17 @@ class Task(abc.ABC):
     @abc.abstractmethod
     def observation(self, sim: Sim, state: TaskState, t: torch.Tensor) -> torch.Tensor:
         """``(nworld, obs_dim)`` observations of the current state; ``t`` = steps done (0 at reset)."""
+
+    def observation_dict(
+        self, sim: Sim, state: TaskState, t: torch.Tensor, observation: torch.Tensor
+    ) -> dict[str, Any]:
+        """The env's ``Dict`` observation of every world (nested dicts of ``(nworld, ...)`` tensors
+        with the env's keys), built around ``observation``, the flat part :meth:`observation` gave.
+
+        Only tasks whose env has a ``Dict`` observation space (:attr:`has_dict_observation`) define it.
+        """
+        raise NotImplementedError(f"{self.env_id} has {type(self.env_observation_space).__name__} "
+                                  "observations, not a Dict")
 
     @abc.abstractmethod
     def transition(

@@ -16,6 +16,16 @@ robot qpos of the previous observation; clipped to the position bounds.
 Reward: the number of tasks still to complete whose ``||q[idx] - goal|| < 0.3`` at this step; they are
 then removed (``remove_task_when_completed``). ``terminated``: every task completed at least once
 (``terminate_on_tasks_completed``). Success: the same, all tasks completed.
+
+Tasks: ``tasks_to_complete`` defaults to D4RL's four (:data:`D4RL_KITCHEN_TASKS`: microwave, kettle, light
+switch, slide cabinet), i.e. ``gym.make("FrankaKitchen-v1", tasks_to_complete=[those four])``, the env our
+kitchen datasets were recorded from and the one D4RL's 0..4 kitchen score counts. A bare
+``gym.make("FrankaKitchen-v1")`` has all seven (:data:`KITCHEN_TASKS`); pass them explicitly for that env,
+whose results carry no D4RL score (:meth:`FrankaKitchen.d4rl_inapplicable_reason`).
+
+Dict observation (:meth:`FrankaKitchen.observation_dict`, for policies trained on the flattened Dict):
+``{"observation": the 59 above, "achieved_goal": {task: q[idx]} (noise-free), "desired_goal": {task: goal}}``
+with one entry per task of ``tasks_to_complete``, as the env's ``_get_obs`` builds it.
 """
 
 from __future__ import annotations
@@ -30,35 +40,77 @@ import torch
 
 from evaluation.tasks.base import ResetSample, Sim, Task, TaskState, Transition, WarpSizes
 
-__all__ = ["FrankaKitchen", "KITCHEN_TASKS"]
+__all__ = ["D4RL_KITCHEN_TASKS", "FrankaKitchen", "KITCHEN_TASKS"]
 
 KITCHEN_TASKS: tuple[str, ...] = (
     "bottom burner", "top burner", "light switch", "slide cabinet", "hinge cabinet", "microwave", "kettle",
 )  # fmt: skip
-"""The env's tasks, in ``OBS_ELEMENT_GOALS`` order (state masks use this order)."""
+"""The env's tasks, in ``OBS_ELEMENT_GOALS`` order (state masks use this order); a bare
+``gym.make("FrankaKitchen-v1")`` sets all of them."""
+
+D4RL_KITCHEN_TASKS: tuple[str, ...] = ("microwave", "kettle", "light switch", "slide cabinet")
+"""D4RL's kitchen tasks, in D4RL's order: its 0..4 score counts these, and the task's default."""
+
+_TASK_ORDER = D4RL_KITCHEN_TASKS + tuple(t for t in KITCHEN_TASKS if t not in D4RL_KITCHEN_TASKS)
+"""The order tasks inferred from an observation layout are listed in (D4RL's four first)."""
 
 _ROBOT_DOF = 9
 _OBS_DIM = 59
 
 
 class FrankaKitchen(Task):
-    """Franka arm in a kitchen; reward 1 per task (burner, switch, cabinets, microwave, kettle) solved.
+    """Franka arm in a kitchen; reward 1 per task of ``tasks_to_complete`` solved.
 
     Args:
-        tasks_to_complete: subset of :data:`KITCHEN_TASKS` (``gym.make`` kwarg); all seven by default.
+        tasks_to_complete: the ``gym.make`` kwarg, tasks from :data:`KITCHEN_TASKS`; default
+            :data:`D4RL_KITCHEN_TASKS` (microwave, kettle, light switch, slide cabinet), the env of the
+            D4RL score and of our kitchen datasets. Pass :data:`KITCHEN_TASKS` for a bare
+            ``gym.make("FrankaKitchen-v1")``.
+
+    Raises:
+        ValueError: an unknown or empty task list (or a single string instead of a list).
     """
 
     env_id = "FrankaKitchen-v1"
     max_episode_steps = 280
+    env_kwarg_names = ("tasks_to_complete",)
     warp_sizes = WarpSizes(nconmax=64, njmax=256)
 
     def __init__(self, tasks_to_complete: Sequence[str] | None = None) -> None:
-        if tasks_to_complete is not None:
-            unknown = set(tasks_to_complete) - set(KITCHEN_TASKS)
-            if unknown:
-                raise ValueError(f"unknown kitchen tasks {sorted(unknown)}; known: {KITCHEN_TASKS}")
-            self.make_kwargs = {"tasks_to_complete": list(tasks_to_complete)}
+        if tasks_to_complete is None:
+            tasks_to_complete = D4RL_KITCHEN_TASKS
+        if isinstance(tasks_to_complete, (str, bytes)) or not isinstance(tasks_to_complete, Sequence):
+            raise ValueError(f"tasks_to_complete must be a list of task names, got {tasks_to_complete!r}")
+        unknown = [task for task in tasks_to_complete if task not in KITCHEN_TASKS]
+        if unknown:
+            raise ValueError(f"unknown kitchen tasks {unknown}; known: {list(KITCHEN_TASKS)}")
+        if not tasks_to_complete:
+            raise ValueError(f"tasks_to_complete is empty; choose tasks from {list(KITCHEN_TASKS)}")
+        self.make_kwargs = {"tasks_to_complete": list(tasks_to_complete)}
+        self.tasks: tuple[str, ...] = tuple(dict.fromkeys(tasks_to_complete))
+        """The env's goal tasks in its order (``tasks_to_complete`` without repeats)."""
         self._consts: dict[str, Any] | None = None
+
+    def config_key(self) -> frozenset[str]:
+        """The set of tasks: the env does not depend on their order."""
+        return frozenset(self.tasks)
+
+    @classmethod
+    def env_kwargs_for_observation(cls, leaves: Sequence[tuple[tuple[str, ...], tuple[int, ...]]]) -> dict[str, Any]:
+        """``{"tasks_to_complete": [...]}`` for the tasks under ``achieved_goal``/``desired_goal`` (D4RL's
+        four first, in D4RL's order); ``{}`` when the leaves name none."""
+        named = {path[1] for path, _ in leaves if len(path) == 2 and path[0] in ("achieved_goal", "desired_goal")}
+        if not named:
+            return {}
+        known = [task for task in _TASK_ORDER if task in named]
+        return {"tasks_to_complete": known + sorted(named - set(known))}
+
+    def d4rl_inapplicable_reason(self) -> str | None:
+        """A reason unless the tasks are exactly D4RL's four."""
+        if set(self.tasks) == set(D4RL_KITCHEN_TASKS):
+            return None
+        return (f"D4RL's kitchen score counts tasks completed out of {', '.join(D4RL_KITCHEN_TASKS)} (0..4); this "
+                f"evaluation's tasks_to_complete is {list(self.tasks)}, so no D4RL-normalised score is reported")
 
     # ---- the Gymnasium side -------------------------------------------------------------------
 
@@ -77,6 +129,10 @@ class FrankaKitchen(Task):
     def observation_space(self) -> gym.spaces.Box:
         """The ``"observation"`` entry of the env's ``Dict`` observation space."""
         return self.reference_env.observation_space["observation"]
+
+    def flat_env_observation(self, observation: Any) -> Any:
+        """The ``"observation"`` entry of the env's ``Dict`` observation (one or a batch)."""
+        return observation["observation"]
 
     def info_success(self, info: Mapping[str, Any]) -> bool:
         return len(info.get("tasks_to_complete", [None])) == 0
@@ -173,6 +229,22 @@ class FrankaKitchen(Task):
             dim=1,
         )
         return clean + noise
+
+    def observation_dict(
+        self, sim: Sim, state: TaskState, t: torch.Tensor, observation: torch.Tensor
+    ) -> dict[str, Any]:
+        """The env's ``Dict`` observation: ``observation`` (the flat 59), ``achieved_goal`` (each task's
+        noise-free ``q[idx]``) and ``desired_goal`` (its goal), per task in the env's order."""
+        c = self._constants()
+        qpos = sim.qpos
+        nworld = qpos.shape[0]
+        achieved: dict[str, torch.Tensor] = {}
+        desired: dict[str, torch.Tensor] = {}
+        for task in self.tasks:
+            k = KITCHEN_TASKS.index(task)
+            achieved[task] = qpos[:, c["indices"][k]]
+            desired[task] = c["goals"][k].to(device=qpos.device, dtype=qpos.dtype).repeat(nworld, 1)
+        return {"observation": observation, "achieved_goal": achieved, "desired_goal": desired}
 
     def action_to_ctrl(
         self, action: torch.Tensor, sim: Sim, state: TaskState, t: torch.Tensor
