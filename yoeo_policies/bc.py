@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import time
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -50,13 +51,18 @@ from .checkpoint import (
 from .config import ActorConfig, _from_dict
 from .data.episodes import EpisodeDataset
 from .nn import DeterministicActor
-from .trainer import MetricsLog, action_bounds, normalise_actions, resolve_device, run_steps, seed_everything
+from .resume import resume_path
+from .trainer import (DEFAULT_CHECKPOINT_INTERVAL_S, STOP_COMPLETE, MetricsLog, StagedRun, StepFn, action_bounds,
+                      check_limits, drive_run, normalise_actions, resolve_device, seed_everything)
 
 if TYPE_CHECKING:
     from .policies import BCPolicy
 
 ALGORITHM = "bc"
 _PREFIX = "bc"  # tensor names in model.safetensors: bc.actor.*, bc.obs_mean, bc.obs_std
+
+#: BCConfig fields a resumed run may change (``steps``: raised, or lowered to no fewer than the steps done).
+RESUMABLE_OVERRIDES = ("steps",)
 
 
 @dataclass
@@ -202,9 +208,14 @@ class BCResult:
         learner: the trained network (on the training device).
         metadata: environment, spaces, adapter, dataset and training record, as in the checkpoint.
         out_dir: the output directory, or ``None`` when nothing was written.
-        timings: ``bc_seconds``, the wall time of the updates.
+        timings: ``bc_seconds``, the wall time of the updates (over all calls of a resumed run).
         history: the logged metrics (``step``, ``steps_per_second``, ``bc/loss``).
-        dataset_mse: the final policy's mean squared error over every pair of the dataset (normalised actions).
+        dataset_mse: the final policy's mean squared error over every pair of the dataset (normalised actions);
+            NaN for a stopped run.
+        stop_reason: ``"complete"`` (checkpoint written), ``"time_limit"`` or ``"step_limit"`` (stopped early: a
+            resume point was written and no checkpoint; continue with ``resume=True``).
+        steps_done: gradient steps done.
+        resume_point: the resume point directory of a stopped run, else ``None``.
     """
 
     learner: BCLearner
@@ -213,6 +224,14 @@ class BCResult:
     timings: dict[str, float]
     history: list[dict[str, float]] = field(default_factory=list)
     dataset_mse: float = float("nan")
+    stop_reason: str = STOP_COMPLETE
+    steps_done: int = 0
+    resume_point: Path | None = None
+
+    @property
+    def finished(self) -> bool:
+        """Whether all ``steps`` ran (and the checkpoint was written, with an out dir)."""
+        return self.stop_reason == STOP_COMPLETE
 
     @cached_property
     def policy(self) -> "BCPolicy":
@@ -220,6 +239,98 @@ class BCResult:
         from .policies import BCPolicy
 
         return BCPolicy(self.learner, metadata=self.metadata)
+
+
+class BCRun(StagedRun):
+    """One behaviour-cloning run, advanced in chunks (one stage, ``bc``); the interface of
+    :class:`~yoeo_policies.trainer.YOEORun` with :func:`train_bc`'s arguments.
+
+    Raises:
+        as :class:`~yoeo_policies.trainer.YOEORun`.
+    """
+
+    algorithm = ALGORITHM
+    stages = ("bc",)
+    step_fields = {"bc": "steps"}
+    resumable_overrides = RESUMABLE_OVERRIDES
+
+    def __init__(
+        self,
+        dataset: EpisodeDataset,
+        config: BCConfig | None = None,
+        out_dir: str | os.PathLike[str] | None = None,
+        device: str | torch.device | None = "auto",
+        observation_space: gym.Space | None = None,
+        action_space: gym.Space | None = None,
+        env_id: str | None = None,
+        progress: bool = True,
+        *,
+        resume: bool = False,
+        overwrite: bool = False,
+    ) -> None:
+        saved = self._open(Path(out_dir) if out_dir is not None else None, resume, overwrite)
+        if config is None:
+            config = BCConfig.from_dict(saved["config"]) if saved is not None else BCConfig()
+        config.validate()
+        self.config, self.progress = config, progress
+        self.device = device = resolve_device(device)
+        capture = should_capture(config.capture, device)
+        low, high = action_bounds(dataset, action_space)
+        self.record = record = DatasetRecord.from_dataset(dataset)
+        self.env_id = env_id if env_id is not None else dataset.env_id
+        self.dataset, self.observation_space, self.action_space = dataset, observation_space, action_space
+        out_path = self.out_path
+        self.identity = {}
+        tensors = None
+        if out_path is not None:
+            self.identity = {"dataset_sha256": record.sha256, "env_id": self.env_id,
+                             "action_low": low.tolist(), "action_high": high.tolist()}
+            if saved is not None:
+                tensors = self._check(saved, config.to_dict())
+            out_path.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(out_path / "train_config.json", {
+                "algorithm": ALGORITHM, "bc": config.to_dict(), "dataset_id": dataset.dataset_id,
+                "env_id": self.env_id, "device": str(device), "dataset_sha256": record.sha256,
+            })
+        seed_everything(config.seed)
+        observations, actions = normalise_actions(dataset, low, high).state_action_pairs()
+        self.learner: BCLearner = BCLearner(dataset.obs_dim, dataset.act_dim, config)
+        self.learner.set_observation_statistics(observations)
+        self.learner.to(device)
+        self.learner.make_optimizers(capturable=capture)
+        self.sampler = StateActionSampler(observations, actions, device)
+        self.log = MetricsLog(out_path)
+        self._begin(saved, tensors)
+
+    def _step_fn(self, stage: str) -> StepFn:
+        learner, sampler, batch = self.learner, self.sampler, self.config.batch_size
+        return lambda: learner.update(*sampler.sample(batch))
+
+    def _metadata(self, mse: float) -> CheckpointMetadata:
+        return CheckpointMetadata(
+            env_id=self.env_id, observation_space=self.observation_space, action_space=self.action_space,
+            adapter=dict(self.dataset.adapter), dataset=self.record,
+            training={"steps": self.config.steps, "bc_seconds": self.timings["bc_seconds"], "dataset_mse": mse},
+        )
+
+    def _result(self, mse: float, reason: str, resume_point: Path | None) -> BCResult:
+        return BCResult(self.learner, self._metadata(mse), self.out_path, {"bc_seconds": self.timings["bc_seconds"]},
+                        self.log.history.get("bc", []), mse, reason, self.steps_done, resume_point)
+
+    def stopped(self, reason: str) -> BCResult:
+        """The result of a run stopped early (``reason``: ``"time_limit"`` or ``"step_limit"``)."""
+        return self._result(float("nan"), reason, resume_path(self.out_path) if self.out_path is not None else None)
+
+    def finish(self) -> BCResult:
+        """The dataset MSE and ``checkpoint/`` of a done run; marks its resume point finished."""
+        if not self.done:
+            raise RuntimeError(f"the run is not done (step {self.steps_done} of {self.config.steps}); advance it")
+        mse = dataset_mse(self.learner, self.sampler)
+        result = self._result(mse, STOP_COMPLETE, None)
+        if self.out_path is not None:
+            save_bc_checkpoint(self.out_path / "checkpoint", self.learner, result.metadata)
+            self._mark_finished()
+        return result
 
 
 def train_bc(
@@ -231,57 +342,50 @@ def train_bc(
     action_space: gym.Space | None = None,
     env_id: str | None = None,
     progress: bool = True,
+    *,
+    time_limit_s: float | None = None,
+    resume: bool = False,
+    checkpoint_interval_s: float = DEFAULT_CHECKPOINT_INTERVAL_S,
+    overwrite: bool = False,
+    stop_after_steps: int | None = None,
 ) -> BCResult:
-    """Train the behaviour-cloning baseline on an offline dataset.
+    """Train the behaviour-cloning baseline on an offline dataset; with an ``out_dir``, resumably.
 
     Args:
         dataset: the episodes (see :mod:`yoeo_policies.data`); every ``(s_t, a_t)`` pair is a training example.
-        config: hyperparameters; the defaults (YOEO's actor, CORL's BC) when ``None``.
-        out_dir: where to write ``train_config.json``, ``bc_metrics.csv`` and ``checkpoint/``; nothing is written
-            when ``None``.
+        config: hyperparameters; the defaults (YOEO's actor, CORL's BC) when ``None`` (with ``resume``: the
+            run's own). A resumed run may change only :data:`RESUMABLE_OVERRIDES`.
+        out_dir: where to write ``train_config.json``, ``bc_metrics.csv``, the resume point ``resume/`` and at the
+            end ``checkpoint/``; nothing is written when ``None``.
         device: ``"auto"`` (CUDA if available), ``"cpu"``, ``"cuda"``, ...
         observation_space / action_space: the environment's spaces (recorded in the checkpoint; the action
             space's bounds define the normalised action box, as for YOEO).
         env_id: the Gymnasium id recorded in the checkpoint (default: the dataset's).
         progress: show a progress bar.
+        time_limit_s: stop after this many wall seconds of this call (set-up included), write a resume point and
+            return a result with ``stop_reason="time_limit"`` (no checkpoint).
+        resume: continue the run in ``out_dir`` from its resume point (refused when the dataset's sha256, the env
+            id, the action bounds or a config field other than ``steps`` differ).
+        checkpoint_interval_s: wall seconds between resume points (``math.inf``: only at a stop).
+        overwrite: discard an unfinished run's resume point in ``out_dir`` and start again.
+        stop_after_steps: stop, as the time limit does, after this many steps of this call
+            (``stop_reason="step_limit"``).
 
     Raises:
-        ValueError: an invalid configuration, or dataset actions outside the action bounds.
+        ValueError: an invalid configuration, dataset actions outside the action bounds, or (resuming) another
+            dataset or configuration (:class:`~yoeo_policies.resume.ResumeMismatchError`, naming the field).
+        FileExistsError / FileNotFoundError / ResumeError: see :class:`~yoeo_policies.trainer.YOEORun`.
     """
-    config = config or BCConfig()
-    config.validate()
-    device = resolve_device(device)
-    capture = should_capture(config.capture, device)
-    low, high = action_bounds(dataset, action_space)
-    record = DatasetRecord.from_dataset(dataset)
-    env_id = env_id if env_id is not None else dataset.env_id
-    out_path = Path(out_dir) if out_dir is not None else None
-    if out_path is not None:
-        out_path.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(out_path / "train_config.json", {
-            "algorithm": ALGORITHM, "bc": config.to_dict(), "dataset_id": dataset.dataset_id, "env_id": env_id,
-            "device": str(device), "dataset_sha256": record.sha256,
-        })
-    seed_everything(config.seed)
-    observations, actions = normalise_actions(dataset, low, high).state_action_pairs()
-    learner = BCLearner(dataset.obs_dim, dataset.act_dim, config)
-    learner.set_observation_statistics(observations)
-    learner.to(device)
-    learner.make_optimizers(capturable=capture)
-    sampler = StateActionSampler(observations, actions, device)
-
-    log = MetricsLog(out_path)
-    seconds = run_steps("bc", lambda: learner.update(*sampler.sample(config.batch_size)), config.steps, config,
-                        device, log, progress)
-    mse = dataset_mse(learner, sampler)
-    metadata = CheckpointMetadata(
-        env_id=env_id, observation_space=observation_space, action_space=action_space,
-        adapter=dict(dataset.adapter), dataset=record,
-        training={"steps": config.steps, "bc_seconds": seconds, "dataset_mse": mse},
-    )
-    if out_path is not None:
-        save_bc_checkpoint(out_path / "checkpoint", learner, metadata)
-    return BCResult(learner, metadata, out_path, {"bc_seconds": seconds}, log.history.get("bc", []), mse)
+    started = time.perf_counter()
+    check_limits(out_dir, time_limit_s, checkpoint_interval_s, stop_after_steps)
+    run = BCRun(dataset, config, out_dir, device, observation_space, action_space, env_id, progress,
+                resume=resume, overwrite=overwrite)
+    try:
+        reason = drive_run(run, time_limit_s=time_limit_s, checkpoint_interval_s=checkpoint_interval_s,
+                           stop_after_steps=stop_after_steps, started=started)
+    finally:
+        run.close()
+    return run.finish() if reason == STOP_COMPLETE else run.stopped(reason)
 
 
 @torch.no_grad()

@@ -16,10 +16,12 @@ class CapturedStep:
     into a CUDA graph, and every call replays the graph; the returned tensors are static buffers overwritten by
     each replay. The optimisers inside must have been built with ``capturable=True``. The warm-up runs are real
     updates and count as steps; recording the graph runs nothing, so ``warmup`` steps have run when
-    construction returns (``steps_done``).
+    construction returns (``steps_done``). ``on_warmup``, if given, is called with each warm-up step's outputs
+    (on the side stream, where they are valid), so that a caller can log them like any other step.
     """
 
-    def __init__(self, step_fn: StepFn, capture: bool, warmup: int = 3) -> None:
+    def __init__(self, step_fn: StepFn, capture: bool, warmup: int = 3,
+                 on_warmup: Callable[[dict[str, torch.Tensor]], None] | None = None) -> None:
         self.step_fn = step_fn
         self.graph: torch.cuda.CUDAGraph | None = None
         self.steps_done = 0
@@ -29,7 +31,9 @@ class CapturedStep:
             side.wait_stream(torch.cuda.current_stream())
             with torch.cuda.stream(side):
                 for _ in range(warmup):
-                    step_fn()
+                    outputs = step_fn()
+                    if on_warmup is not None:
+                        on_warmup(outputs)
             torch.cuda.current_stream().wait_stream(side)
             self.graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self.graph):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import shlex
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -76,10 +77,28 @@ def _check_train_options(args: argparse.Namespace) -> None:
         raise ValueError("--steps applies to --algorithm bc; YOEO's two stages take --value-steps and --q-steps")
 
 
+def _resumed_config(args: argparse.Namespace) -> dict | None:
+    """With ``--resume`` (and no ``--config``), the run's own configuration: explicit options then change it."""
+    if not args.resume or args.config:
+        return None
+    from .resume import ResumeMismatchError, read_state
+
+    state = read_state(args.out)
+    if state.get("algorithm") != args.algorithm:
+        raise ResumeMismatchError("algorithm", f"cannot resume {args.out}: it holds a {state.get('algorithm')!r} "
+                                               f"run; pass --algorithm {state.get('algorithm')}")
+    return state["config"]
+
+
 def _bc_config_from_args(args: argparse.Namespace) -> BCConfig:
-    config = BCConfig(seed=args.seed)
+    config = BCConfig(seed=0 if args.seed is None else args.seed)
+    saved = _resumed_config(args)
+    if saved is not None:
+        config = BCConfig.from_dict(saved)
     if args.config:
         config = BCConfig.from_dict(json.loads(Path(args.config).read_text()))
+    if args.seed is not None:
+        config.seed = args.seed
     if args.steps is not None:
         config.steps = args.steps
     config.validate()
@@ -87,9 +106,14 @@ def _bc_config_from_args(args: argparse.Namespace) -> BCConfig:
 
 
 def _config_from_args(args: argparse.Namespace, dataset_id: str) -> YOEOConfig:
-    config = YOEOConfig.for_dataset(dataset_id, seed=args.seed)
+    config = YOEOConfig.for_dataset(dataset_id, seed=0 if args.seed is None else args.seed)
+    saved = _resumed_config(args)
+    if saved is not None:
+        config = YOEOConfig.from_dict(saved)
     if args.config:
         config = YOEOConfig.from_dict(json.loads(Path(args.config).read_text()))
+    if args.seed is not None:
+        config.seed = args.seed
     if args.value_steps is not None:
         config.value.steps = args.value_steps
     if args.q_steps is not None:
@@ -100,10 +124,55 @@ def _config_from_args(args: argparse.Namespace, dataset_id: str) -> YOEOConfig:
     return config
 
 
+def _resume_command(args: argparse.Namespace) -> str:
+    """The ``yoeo train`` command that continues the run of ``args``."""
+    words = ["yoeo", "train"]
+    if args.algorithm != "yoeo":
+        words += ["--algorithm", args.algorithm]
+    words += ["--dataset", args.dataset, "--out", args.out]
+    for option, value in (("--env-id", args.env_id), ("--device", None if args.device == "auto" else args.device),
+                          ("--time-limit", args.time_limit)):
+        if value is not None:
+            words += [option, str(value)]
+    return shlex.join([*words, "--resume"])
+
+
+def _train_limits(args: argparse.Namespace) -> dict:
+    limits = {"time_limit_s": args.time_limit, "resume": args.resume, "overwrite": args.overwrite,
+              "stop_after_steps": args.stop_after_steps}
+    if args.checkpoint_interval is not None:
+        limits["checkpoint_interval_s"] = args.checkpoint_interval
+    return limits
+
+
+def _report_stop(args: argparse.Namespace, summary: dict, stop_reason: str, steps: dict) -> None:
+    """Add the stop and the resume command to ``summary``; say it on stderr too."""
+    command = _resume_command(args)
+    summary.update({"status": "stopped", "stop_reason": stop_reason, "steps_done": steps,
+                    "resume_command": command})
+    why = "the time limit" if stop_reason == "time_limit" else "--stop-after-steps"
+    done = ", ".join(f"{stage} {n} steps" for stage, n in steps.items())
+    print(f"yoeo train: stopped by {why} ({done}); the resume point is {Path(args.out) / 'resume'}; continue with:\n"
+          f"  {command}", file=sys.stderr)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
+    from .resume import ResumeError, RunFinishedError
     from .trainer import train
 
     _check_train_options(args)
+    try:
+        return _train(args, train)
+    except RunFinishedError as finished:
+        print(f"yoeo train: {finished}", file=sys.stderr)
+        print(json.dumps({"out": args.out, "algorithm": args.algorithm, "status": "finished"}, indent=2))
+        return 0
+    except (FileExistsError, ResumeError) as error:
+        print(f"yoeo train: error: {error}", file=sys.stderr)
+        return 2
+
+
+def _train(args: argparse.Namespace, train) -> int:
     dataset = _load_dataset(args.dataset, args.download)
     observation_space, action_space = _env_spaces(args.env_id or dataset.env_id)
     if args.algorithm == "bc":
@@ -111,17 +180,26 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         bc = train_bc(dataset, _bc_config_from_args(args), out_dir=args.out, device=args.device,
                       observation_space=observation_space, action_space=action_space,
-                      env_id=args.env_id or dataset.env_id)
-        print(json.dumps({"out": str(bc.out_dir), "algorithm": "bc", "timings": bc.timings,
-                          "dataset_mse": bc.dataset_mse}, indent=2))
+                      env_id=args.env_id or dataset.env_id, **_train_limits(args))
+        summary = {"out": str(bc.out_dir), "algorithm": "bc", "timings": bc.timings}
+        if bc.finished:
+            summary.update({"status": "finished", "dataset_mse": bc.dataset_mse})
+        else:
+            _report_stop(args, summary, bc.stop_reason, {"bc": bc.steps_done})
+        print(json.dumps(summary, indent=2))
         return 0
     config = _config_from_args(args, dataset.dataset_id)
     result = train(dataset, config, out_dir=args.out, device=args.device,
                    observation_space=observation_space, action_space=action_space,
-                   env_id=args.env_id or dataset.env_id)
-    print(json.dumps({"out": str(result.out_dir), "timings": result.timings,
-                      "stage1_value_vs_mc": result.diagnostics["stage1"]["ensemble_mean"],
-                      "stage2_q_vs_mc": result.diagnostics["stage2"]["on_policy_min_q"]}, indent=2))
+                   env_id=args.env_id or dataset.env_id, **_train_limits(args))
+    summary = {"out": str(result.out_dir), "timings": result.timings}
+    if result.finished:
+        summary.update({"status": "finished",
+                        "stage1_value_vs_mc": result.diagnostics["stage1"]["ensemble_mean"],
+                        "stage2_q_vs_mc": result.diagnostics["stage2"]["on_policy_min_q"]})
+    else:
+        _report_stop(args, summary, result.stop_reason, result.steps)
+    print(json.dumps(summary, indent=2, allow_nan=True))
     return 0
 
 
@@ -182,13 +260,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--env-id", default=None, help="Gymnasium env id (default: the dataset's)")
     p.add_argument("--device", default="auto")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="seed (default 0; with --resume, the run's)")
     p.add_argument("--config", default=None, help="JSON file with a full YOEOConfig (a BCConfig with --algorithm bc)")
     p.add_argument("--steps", type=int, default=None, help="bc: gradient steps (default 1M)")
     p.add_argument("--value-steps", type=int, default=None, help="stage-1 steps (default 1M)")
     p.add_argument("--q-steps", type=int, default=None, help="stage-2 steps (default 1M)")
     p.add_argument("--regularizer-weight", type=float, default=None, help="lambda (default 0.1, 1.0 medium-expert)")
     p.add_argument("--download", action="store_true", help="allow downloading a Minari dataset")
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="stop after this many seconds of this call, write the resume point DIR/resume/ and print "
+                        "the command that continues the run")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its resume point (same dataset and configuration; only "
+                        "the steps options may change)")
+    p.add_argument("--overwrite", action="store_true", help="discard an unfinished run in --out and start again")
+    p.add_argument("--checkpoint-interval", type=float, default=None, metavar="SECONDS",
+                   help="seconds between resume points (default 120)")
+    p.add_argument("--stop-after-steps", type=int, default=None, metavar="N",
+                   help="stop (as --time-limit does) after N steps of this call")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="evaluate a checkpoint for N episodes")
