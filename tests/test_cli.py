@@ -58,3 +58,21 @@ def test_env_id_given_on_the_command_line_is_recorded_in_the_checkpoint(tmp_path
     capsys.readouterr()
     assert main(["evaluate", str(run), "--episodes", "1", "--backend", "gymnasium"]) == 0
     assert "Hopper-v5" in capsys.readouterr().out
+
+
+def test_dataset_spaces_use_the_env_kwargs_the_dataset_records():
+    """Kitchen data of the four D4RL tasks: the checkpoint's spaces are those of that env, not of the bare one."""
+    import numpy as np
+
+    from yoeo_policies.cli import dataset_spaces
+    from yoeo_policies.data.episodes import Episode, EpisodeDataset
+
+    tasks = ["microwave", "kettle", "light switch", "slide cabinet"]
+    episode = Episode(np.zeros((2, 3)), np.zeros((1, 9)), np.zeros(1), np.zeros(1, bool), np.ones(1, bool))
+    four = EpisodeDataset([episode], env_id="FrankaKitchen-v1", metadata={
+        "env_kwargs": {"tasks_to_complete": tasks, "max_episode_steps": 280}})
+    observation_space, action_space = dataset_spaces(four)
+    assert sorted(observation_space["achieved_goal"].spaces) == sorted(tasks)
+    assert action_space.shape == (9,)
+    bare, _ = dataset_spaces(EpisodeDataset([episode], env_id="FrankaKitchen-v1"))
+    assert len(bare["achieved_goal"].spaces) == 7

@@ -17,7 +17,7 @@ from .config import YOEOConfig
 
 #: Modules that contribute sub-commands; each defines ``add_commands(subparsers) -> None``.
 _COMMAND_MODULES: tuple[str, ...] = ("yoeo_policies.cli_registry", "yoeo_policies.cli_service", "yoeo_policies.cli_datasets",
-                                      "yoeo_policies.cli_online")
+                                      "yoeo_policies.cli_online", "yoeo_policies.cli_suite")
 
 
 def _load_dataset(spec: str, download: bool):
@@ -43,7 +43,18 @@ def _load_dataset(spec: str, download: bool):
     return sources.load_minari(spec, download=download)
 
 
-def _env_spaces(env_id: str | None):
+def dataset_spaces(dataset, env_id: str | None = None):
+    """The spaces a policy trained on ``dataset`` is for: ``env_id`` (default the dataset's) made with the
+    ``env_kwargs`` the dataset records (e.g. FrankaKitchen-v1's four D4RL tasks, whose Dict observation differs
+    from the bare env's)."""
+    kwargs = dataset.metadata.get("env_kwargs") if isinstance(dataset.metadata, dict) else None
+    return _env_spaces(env_id or dataset.env_id, kwargs if isinstance(kwargs, dict) else None)
+
+
+def _env_spaces(env_id: str | None, env_kwargs: dict | None = None):
+    """``(observation_space, action_space)`` of ``gym.make(env_id, **env_kwargs)``; ``(None, None)`` without an id.
+
+    Only the kwargs that shape the spaces are passed (``max_episode_steps`` and the like are left out)."""
     if not env_id:
         return None, None
     import gymnasium as gym
@@ -55,12 +66,16 @@ def _env_spaces(env_id: str | None):
         import gymnasium_robotics
 
         gym.register_envs(gymnasium_robotics)
-    env = gym.make(env_id)
+    shaping = {k: v for k, v in (env_kwargs or {}).items() if k in _SPACE_KWARGS}
+    env = gym.make(env_id, **shaping)
     try:
         return env.observation_space, env.action_space
     finally:
         env.close()
 
+
+#: gym.make kwargs that change an env's observation or action space (recorded by our kitchen datasets).
+_SPACE_KWARGS = ("tasks_to_complete",)
 
 _YOEO_ONLY = ("value_steps", "q_steps", "regularizer_weight")
 
@@ -174,7 +189,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace, train) -> int:
     dataset = _load_dataset(args.dataset, args.download)
-    observation_space, action_space = _env_spaces(args.env_id or dataset.env_id)
+    observation_space, action_space = dataset_spaces(dataset, args.env_id)
     if args.algorithm == "bc":
         from .bc import train_bc
 
