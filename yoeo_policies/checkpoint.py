@@ -9,10 +9,18 @@ tensor file. A YOEO ``model.safetensors`` holds the state dicts of ``value``, ``
 under those prefixes. ``optimizer.safetensors`` (optional, for resuming) holds the optimiser tensors; the
 optimisers' hyperparameters are in ``config.json``.
 
+A YOEO ``config.json`` lists the networks its ``model.safetensors`` holds under ``"modules"`` (checkpoints without
+the entry hold all four). A *slim* checkpoint (:func:`slim_checkpoint`, ``yoeo publish --slim``) holds only what
+the published policies need, ``q`` and ``actor`` (:data:`SLIM_MODULES`), or one of them, and no optimiser state;
+its ``"full_checkpoint"`` entry records where the full checkpoint was and the checksums of its files. Loading it
+gives a learner whose left-out networks are :class:`AbsentModule` placeholders: the actor policy, the
+non-parametric policy and the critic's Q values work, while the critic's value quantiles, resuming training or any
+other use of the value ensemble raise :class:`MissingModuleError`, which names the full checkpoint.
+
 :func:`save_checkpoint` / :func:`load_checkpoint` read and write YOEO learners; :func:`write_checkpoint`,
 :func:`read_config`, :func:`read_tensors` and :func:`load_module_state` are the algorithm-independent parts that
-:mod:`yoeo_policies.bc` builds on. A loader given another algorithm's checkpoint raises
-:class:`AlgorithmMismatchError`.
+:mod:`yoeo_policies.bc` builds on; :func:`slim_checkpoint` and :func:`checkpoint_contents` work on both. A loader
+given another algorithm's checkpoint raises :class:`AlgorithmMismatchError`.
 
 A checkpoint is written into a temporary sibling directory and renamed into place, so a reader sees the old
 checkpoint or the whole new one. Loading verifies the format, every checksum and every tensor shape and raises
@@ -28,7 +36,7 @@ import platform
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
-from typing import Any, Mapping, Protocol
+from typing import Any, Mapping, Protocol, Sequence
 
 import gymnasium as gym
 import torch
@@ -46,6 +54,19 @@ CONFIG_FILE = "config.json"
 MODEL_FILE = "model.safetensors"
 OPTIMIZER_FILE = "optimizer.safetensors"
 MODULES = ("value", "value_target", "q", "actor")
+#: The networks a slim checkpoint keeps by default: what the actor policy (``actor``) and the non-parametric
+#: policy and the critic's Q values (``q``) need. ``value`` and ``value_target`` serve training, resuming and the
+#: critic's value quantiles only.
+SLIM_MODULES = ("q", "actor")
+#: What each YOEO network is, and what needs it (for error messages and model cards).
+MODULE_ROLES: dict[str, str] = {
+    "value": "the value ensemble Y (stage-1 training, stage-2 targets, Critic.value_quantiles)",
+    "value_target": "the value ensemble's EMA target (stage-1 training)",
+    "q": "the Q ensemble (NonParametricPolicy, Critic.q_values / min_q, stage-2 training)",
+    "actor": "the actor (ActorPolicy, stage-2 training)",
+}
+_MODULE_NAMES = {"value": "the value ensemble", "value_target": "the value ensemble's target",
+                 "q": "the Q ensemble", "actor": "the actor"}
 #: Algorithm -> the config.json entry holding its configuration.
 ALGORITHMS: dict[str, str] = {"yoeo": "yoeo_config", "bc": "bc_config"}
 _ALGORITHM_NAMES = {"yoeo": "YOEO", "bc": "behaviour-cloning (BC)"}
@@ -81,6 +102,112 @@ class AlgorithmMismatchError(CheckpointError):
             f"{_CONTENTS[found]}; {_HOW_TO_LOAD[found]}"
         )
         self.found, self.expected = found, expected
+
+
+def _describe_full_checkpoint(full: Mapping[str, Any] | None) -> str:
+    """Where the full checkpoint of a slim one is, for messages."""
+    if not isinstance(full, Mapping) or not full.get("path"):
+        return ("no full checkpoint is recorded: use the training run's checkpoint/ directory "
+                "(yoeo train --out DIR writes DIR/checkpoint)")
+    model = (full.get("files") or {}).get(MODEL_FILE) or {}
+    digest = f" (its {MODEL_FILE} has sha256 {model['sha256']})" if model.get("sha256") else ""
+    return f"the full checkpoint was published from {full['path']}{digest}: load that one"
+
+
+class MissingModuleError(CheckpointError, AttributeError):
+    """A network that a slim checkpoint was published without was asked for (the value quantiles, resuming
+    training, or a policy whose network was left out).
+
+    It is also an ``AttributeError``, so ``hasattr`` on a left-out network is ``False``.
+
+    Attributes:
+        directory: the slim checkpoint.
+        module: the missing network (``"value"``, ``"value_target"``, ``"q"`` or ``"actor"``).
+        modules: the networks the checkpoint holds.
+        full_checkpoint: its ``"full_checkpoint"`` record (path and file checksums), or ``None``.
+    """
+
+    def __init__(self, directory: str | os.PathLike[str] | None, module: str, modules: Sequence[str],
+                 full_checkpoint: Mapping[str, Any] | None, needed_for: str) -> None:
+        where = f"{directory}" if directory is not None else "this learner"
+        held = ", ".join(modules) or "no network"
+        super().__init__(
+            f"{needed_for} needs {_MODULE_NAMES.get(module, module)} ({module!r}), but {where} is a slim "
+            f"checkpoint published without {_MODULE_NAMES.get(module, module)}: it holds {held} only; "
+            f"{_describe_full_checkpoint(full_checkpoint)}"
+        )
+        self.directory = None if directory is None else Path(directory)
+        self.module, self.modules = module, tuple(modules)
+        self.full_checkpoint = None if full_checkpoint is None else dict(full_checkpoint)
+
+
+class AbsentModule(torch.nn.Module):
+    """The stand-in for a network a slim checkpoint does not hold: no parameters, no state; calling it or reading
+    any of the network's attributes (``learner.value.ensemble_size``) raises :class:`MissingModuleError`.
+
+    Args:
+        name: which of :data:`MODULES` it stands for.
+        directory: the checkpoint it was loaded from.
+        modules: the networks that checkpoint holds.
+        full_checkpoint: the checkpoint's ``"full_checkpoint"`` record, or ``None``.
+    """
+
+    def __init__(self, name: str, directory: str | os.PathLike[str] | None, modules: Sequence[str],
+                 full_checkpoint: Mapping[str, Any] | None) -> None:
+        super().__init__()
+        self.module_name = name
+        self.directory = None if directory is None else str(directory)
+        self.held_modules = tuple(modules)
+        self.full_checkpoint = None if full_checkpoint is None else dict(full_checkpoint)
+
+    def missing(self, needed_for: str) -> MissingModuleError:
+        """The error to raise when ``needed_for`` (e.g. ``"Critic.value_quantiles"``) needs this network."""
+        return MissingModuleError(self.directory, self.module_name, self.held_modules, self.full_checkpoint,
+                                  needed_for)
+
+    def forward(self, *args: Any, **kwargs: Any) -> Any:
+        raise self.missing(f"calling learner.{self.module_name}")
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            if name.startswith("_") or "module_name" not in self.__dict__:
+                raise
+            raise self.missing(f"learner.{self.module_name}.{name}") from None
+
+    def extra_repr(self) -> str:
+        return f"{self.module_name!r} (not in the slim checkpoint {self.directory})"
+
+
+def absent_modules(learner: torch.nn.Module) -> tuple[str, ...]:
+    """The networks of :data:`MODULES` that ``learner`` lacks (loaded from a slim checkpoint), in that order."""
+    return tuple(name for name in MODULES if isinstance(getattr(learner, name, None), AbsentModule))
+
+
+def require_modules(learner: torch.nn.Module, names: Sequence[str], needed_for: str) -> None:
+    """Raise :class:`MissingModuleError` if ``learner`` lacks one of ``names`` (it came from a slim checkpoint).
+
+    Args:
+        learner: a ``YOEOLearner``.
+        names: the networks ``needed_for`` uses.
+        needed_for: what needs them, for the message (``"ActorPolicy"``, ``"Critic.value_quantiles"``).
+    """
+    for name in names:
+        module = getattr(learner, name, None)
+        if isinstance(module, AbsentModule):
+            raise module.missing(needed_for)
+
+
+def _checked_module_list(modules: Sequence[str], where: str) -> tuple[str, ...]:
+    """``modules`` as a tuple in :data:`MODULES` order, after checking they are known, distinct and not none."""
+    if isinstance(modules, str) or not all(isinstance(m, str) for m in modules):
+        raise ValueError(f"{where}: modules must be a list of network names, got {modules!r}")
+    unknown = sorted(set(modules) - set(MODULES))
+    if unknown or not modules or len(set(modules)) != len(modules):
+        raise ValueError(f"{where}: modules must be distinct names among {', '.join(MODULES)} (at least one), "
+                         f"got {list(modules)!r}")
+    return tuple(name for name in MODULES if name in modules)
 
 
 @dataclass
@@ -195,10 +322,10 @@ def package_versions() -> dict[str, str | None]:
 # --------------------------------------------------------------------------------------------------- saving
 
 
-def _model_tensors(learner: YOEOLearner) -> dict[str, torch.Tensor]:
+def _model_tensors(learner: YOEOLearner, modules: Sequence[str] = MODULES) -> dict[str, torch.Tensor]:
     return {
         f"{name}.{key}": value.detach().to("cpu").contiguous()
-        for name in MODULES
+        for name in modules
         for key, value in getattr(learner, name).state_dict().items()
     }
 
@@ -257,6 +384,7 @@ def save_checkpoint(
     learner: YOEOLearner,
     metadata: CheckpointMetadata | Mapping[str, Any] | None = None,
     include_optimizer: bool = False,
+    modules: Sequence[str] | None = None,
 ) -> Path:
     """Write ``learner`` and ``metadata`` as a checkpoint directory, atomically.
 
@@ -266,18 +394,38 @@ def save_checkpoint(
         learner: the networks (and, with ``include_optimizer``, the optimisers) to save.
         metadata: environment, spaces, adapter, dataset and progress (a dict of ``CheckpointMetadata`` fields is
             accepted).
-        include_optimizer: also write ``optimizer.safetensors`` so that training can resume.
+        include_optimizer: also write ``optimizer.safetensors`` so that training can resume (full checkpoints
+            only).
+        modules: the networks to write (recorded as ``"modules"`` in ``config.json``); default every network the
+            learner has: all of :data:`MODULES`, or those a learner loaded from a slim checkpoint holds (its
+            ``"full_checkpoint"`` record is carried over). Fewer than all four make a slim checkpoint.
 
     Returns:
         the directory.
+
+    Raises:
+        MissingModuleError: ``modules`` names a network the learner lacks (it came from a slim checkpoint).
+        ValueError: unknown module names, or ``include_optimizer`` for a slim checkpoint.
     """
+    absent = absent_modules(learner)
+    if modules is None:
+        modules = tuple(name for name in MODULES if name not in absent)
+    modules = _checked_module_list(modules, "save_checkpoint")
+    require_modules(learner, modules, "save_checkpoint")
+    if include_optimizer and modules != MODULES:
+        raise ValueError(f"a slim checkpoint (modules {', '.join(modules)}) holds no optimiser state: it cannot "
+                         "resume training; save all networks to include the optimisers")
     entries = {
         "algorithm": "yoeo",
         "yoeo_config": learner.config.to_dict(),
         "dims": {"obs_dim": int(learner.obs_dim), "act_dim": int(learner.act_dim)},
         **CheckpointMetadata.coerce(metadata).to_json(),
+        "modules": list(modules),
     }
-    return write_checkpoint(directory, entries, _model_tensors(learner),
+    if modules != MODULES:
+        full = next((getattr(learner, name).full_checkpoint for name in absent), None)
+        entries["full_checkpoint"] = full
+    return write_checkpoint(directory, entries, _model_tensors(learner, modules),
                             optimizer_payload(learner) if include_optimizer else None)
 
 
@@ -386,6 +534,71 @@ def read_config(directory: str | os.PathLike[str], algorithm: str | None = None)
         if key not in config:
             raise CheckpointError(f"{path} lacks the {key!r} entry; the checkpoint is incomplete")
     return config
+
+
+def checkpoint_modules(config: Mapping[str, Any], directory: str | os.PathLike[str] | None = None) -> tuple[str, ...]:
+    """The YOEO networks a checkpoint's ``config.json`` says its ``model.safetensors`` holds, in :data:`MODULES`
+    order: its ``"modules"`` entry, or all four for checkpoints written before the entry existed.
+
+    Raises:
+        CheckpointError: a malformed ``"modules"`` entry.
+    """
+    if "modules" not in config:
+        return MODULES
+    try:
+        return _checked_module_list(config["modules"], f"{Path(directory or '.') / CONFIG_FILE}")
+    except (ValueError, TypeError) as exc:
+        raise CheckpointError(f"{exc}; the checkpoint is corrupted") from None
+
+
+@dataclass(frozen=True)
+class CheckpointContents:
+    """What a checkpoint holds, read from its ``config.json`` (see :func:`checkpoint_contents`).
+
+    Attributes:
+        algorithm: ``"yoeo"`` or ``"bc"``.
+        modules: the networks in ``model.safetensors`` (YOEO: names of :data:`MODULES`; BC: ``("policy",)``).
+        omitted: YOEO networks left out (empty for a full checkpoint and for BC).
+        optimizer_state: it has ``optimizer.safetensors`` (it can resume training).
+        full_checkpoint: for a checkpoint made by :func:`slim_checkpoint`, where the full one was and the
+            checksums of its files; else ``None``.
+    """
+
+    algorithm: str
+    modules: tuple[str, ...]
+    omitted: tuple[str, ...]
+    optimizer_state: bool
+    full_checkpoint: dict[str, Any] | None
+
+    @property
+    def slim(self) -> bool:
+        """It holds only what its policies need: no value ensemble (YOEO) and no optimiser state."""
+        return not self.optimizer_state and not {"value", "value_target"} & set(self.modules)
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``contents`` entry of a registry manifest."""
+        return {"slim": self.slim, "algorithm": self.algorithm, "modules": list(self.modules),
+                "omitted": list(self.omitted), "optimizer_state": self.optimizer_state,
+                "full_checkpoint": self.full_checkpoint}
+
+
+def checkpoint_contents(config: Mapping[str, Any], directory: str | os.PathLike[str] | None = None
+                        ) -> CheckpointContents:
+    """What a checked ``config.json`` (see :func:`read_config`) says its checkpoint holds.
+
+    Raises:
+        CheckpointError: an unknown algorithm or a malformed ``"modules"`` entry.
+    """
+    algorithm = checkpoint_algorithm(config)
+    files = config.get("files") if isinstance(config.get("files"), Mapping) else {}
+    full = config.get("full_checkpoint")
+    full = dict(full) if isinstance(full, Mapping) else None
+    if algorithm == "yoeo":
+        modules = checkpoint_modules(config, directory)
+        omitted = tuple(name for name in MODULES if name not in modules)
+    else:
+        modules, omitted = ("policy",), ()
+    return CheckpointContents(algorithm, modules, omitted, OPTIMIZER_FILE in files, full)
 
 
 def read_metadata(directory: str | os.PathLike[str]) -> CheckpointMetadata:
@@ -509,10 +722,15 @@ def load_checkpoint(
         load_optimizer: also restore the optimisers from ``optimizer.safetensors`` (which must exist).
         capturable: create the restored optimisers capturable (CUDA-graph training).
 
+    A slim checkpoint gives a learner whose left-out networks are :class:`AbsentModule` placeholders (see
+    :func:`absent_modules`); using one raises :class:`MissingModuleError`.
+
     Raises:
         AlgorithmMismatchError: a checkpoint of another algorithm (a behaviour-cloning baseline).
+        MissingModuleError: ``load_optimizer`` for a slim checkpoint (it cannot resume training).
         CheckpointError: missing directory or file, unreadable JSON, other format version, sha256 or size
-            mismatch (truncated or altered file), tensors that do not fit the configured networks.
+            mismatch (truncated or altered file), tensors that do not fit the configured networks or that
+            ``"modules"`` does not list.
     """
     directory = Path(directory)
     config = read_config(directory, algorithm="yoeo")
@@ -522,15 +740,114 @@ def load_checkpoint(
         obs_dim, act_dim = int(config["dims"]["obs_dim"]), int(config["dims"]["act_dim"])
     except (ValueError, TypeError, KeyError) as exc:
         raise CheckpointError(f"{directory / CONFIG_FILE} has an invalid configuration: {exc}") from exc
+    modules = checkpoint_modules(config, directory)
+    full = config.get("full_checkpoint") if isinstance(config.get("full_checkpoint"), Mapping) else None
+    if load_optimizer and modules != MODULES:
+        missing = next(name for name in MODULES if name not in modules)
+        raise MissingModuleError(directory, missing, modules, full,
+                                 "resuming training (load_checkpoint(load_optimizer=True))")
     tensors = read_tensors(directory, MODEL_FILE, config["files"])
     learner = YOEOLearner(obs_dim, act_dim, yoeo_config)
     stray = sorted(k for k in tensors if k.split(".", 1)[0] not in MODULES)
     if stray:
         raise CheckpointError(f"{directory / MODEL_FILE} holds tensors of no known network: {stray[:5]}")
+    unlisted = sorted(k for k in tensors if k.split(".", 1)[0] not in modules)
+    if unlisted:
+        raise CheckpointError(f"{directory / MODEL_FILE} holds tensors of networks its {CONFIG_FILE} does not list "
+                              f"under 'modules' ({', '.join(modules)}): {unlisted[:5]}; the checkpoint is altered")
     for name in MODULES:
-        load_module_state(getattr(learner, name), name, tensors, directory / MODEL_FILE)
+        if name in modules:
+            load_module_state(getattr(learner, name), name, tensors, directory / MODEL_FILE)
+        else:
+            setattr(learner, name, AbsentModule(name, directory, modules, full))
     learner.to(device)
     if load_optimizer:
         optimizer_tensors = read_tensors(directory, OPTIMIZER_FILE, config["files"])
         restore_optimizers(learner, config, optimizer_tensors, directory / OPTIMIZER_FILE, capturable)
     return learner, metadata
+
+
+# --------------------------------------------------------------------------------------------------- slim copies
+
+
+def _display_path(path: Path) -> str:
+    """An absolute path with the home directory written as ``~`` (no user's machine path in shipped files)."""
+    resolved = path.resolve()
+    try:
+        return str(Path("~") / resolved.relative_to(Path.home().resolve()))
+    except (ValueError, RuntimeError):
+        return str(resolved)
+
+
+def slim_checkpoint(
+    source: str | os.PathLike[str],
+    destination: str | os.PathLike[str],
+    modules: Sequence[str] | None = None,
+) -> Path:
+    """Write a slim copy of a checkpoint: only the networks its policies need, no optimiser state, atomically.
+
+    For a YOEO checkpoint the copy holds ``modules`` (default :data:`SLIM_MODULES`: ``q`` for the non-parametric
+    policy and the critic's Q values, ``actor`` for the actor policy), bit for bit as in the source, and leaves out
+    ``value`` and ``value_target``. A behaviour-cloning checkpoint holds one network, which is kept; only its
+    optimiser state (if any) is left out. ``config.json`` keeps every entry of the source, records the networks
+    under ``"modules"`` (YOEO) and, under ``"full_checkpoint"``, the source's path (home as ``~``), the sha256 and
+    size of its files and its package versions. A slim source keeps the full checkpoint it records.
+
+    Args:
+        source: a checkpoint directory, or a training output directory holding ``checkpoint/``.
+        destination: the new checkpoint directory (an existing checkpoint there is replaced, any other non-empty
+            directory is refused); not the source.
+        modules: YOEO only: the networks to keep, a non-empty subset of :data:`SLIM_MODULES`.
+
+    Returns:
+        the destination, verified to load.
+
+    Raises:
+        CheckpointError: the source is missing, damaged or lacks a requested network.
+        ValueError: unknown or non-slim ``modules``, ``modules`` for a BC checkpoint, or destination = source.
+    """
+    source = Path(source)
+    if (source / "checkpoint").is_dir() and not (source / CONFIG_FILE).is_file():
+        source = source / "checkpoint"
+    destination = Path(destination)
+    if destination.resolve() == source.resolve():
+        raise ValueError(f"slim_checkpoint writes a copy: the destination {destination} is the source")
+    config = read_config(source)
+    algorithm = checkpoint_algorithm(config)
+    if algorithm == "yoeo":
+        keep = _checked_module_list(SLIM_MODULES if modules is None else modules, "slim_checkpoint")
+        extra = [name for name in keep if name not in SLIM_MODULES]
+        if extra:
+            raise ValueError(f"slim_checkpoint keeps only networks of {', '.join(SLIM_MODULES)}; {', '.join(extra)} "
+                             "serve training (copy the full checkpoint instead)")
+        held = checkpoint_modules(config, source)
+        lacking = [name for name in keep if name not in held]
+        if lacking:
+            raise CheckpointError(f"{source} holds {', '.join(held)} only, not {', '.join(lacking)}: it is a slim "
+                                  f"checkpoint already; {_describe_full_checkpoint(config.get('full_checkpoint'))}")
+        load_checkpoint(source)  # every checksum and shape, before anything is written
+    else:
+        if modules is not None:
+            raise ValueError(f"{source} is a behaviour-cloning checkpoint with one network; modules= applies to "
+                             "YOEO checkpoints only")
+        from .bc import load_bc_checkpoint  # bc imports this module
+
+        load_bc_checkpoint(source)
+        keep = ()
+    tensors = read_tensors(source, MODEL_FILE, config["files"])
+    if algorithm == "yoeo":
+        tensors = {key: value for key, value in tensors.items() if key.split(".", 1)[0] in keep}
+    full = config.get("full_checkpoint")
+    if not isinstance(full, Mapping):
+        full = {"path": _display_path(source), "files": config["files"], "versions": config.get("versions")}
+    entries = {key: value for key, value in config.items()
+               if key not in ("format", "versions", "optimizer", "files")}
+    entries["full_checkpoint"] = dict(full)
+    if algorithm == "yoeo":
+        entries["modules"] = list(keep)
+    write_checkpoint(destination, entries, tensors)
+    if algorithm == "yoeo":
+        load_checkpoint(destination)
+    else:
+        load_bc_checkpoint(destination)
+    return destination

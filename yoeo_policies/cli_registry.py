@@ -1,4 +1,4 @@
-"""``yoeo registry list`` and ``yoeo publish``: the command line of the policy registry."""
+"""``yoeo registry list``, ``yoeo registry size`` and ``yoeo publish``: the command line of the policy registry."""
 
 from __future__ import annotations
 
@@ -69,6 +69,36 @@ def cmd_registry_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_registry_size(args: argparse.Namespace) -> int:
+    """Print the bytes of a registry root (default: the shipped one, against its 30 MB budget); exit status 1
+    when it is over the budget."""
+    from .registry import SHIPPED_REGISTRY_BUDGET_BYTES, registry_size, shipped_registry_dir
+
+    root = Path(args.registry) if args.registry else shipped_registry_dir()
+    if args.budget_mb is not None:
+        if not args.budget_mb > 0:
+            raise ValueError(f"--budget-mb must be > 0, got {args.budget_mb}")
+        budget: int | None = int(round(args.budget_mb * 1e6))
+    else:
+        budget = None if args.registry else SHIPPED_REGISTRY_BUDGET_BYTES
+    size = registry_size(root)
+    if args.json:
+        print(json.dumps({**size.to_dict(), "budget_bytes": budget,
+                          "within_budget": None if budget is None else size.within(budget)}, indent=2))
+    else:
+        print(size.table(budget))
+    return 0 if budget is None or size.within(budget) else 1
+
+
+def _slim_modules(text: str | None) -> list[str] | None:
+    if text is None:
+        return None
+    names = [name.strip() for name in text.split(",") if name.strip()]
+    if not names:
+        raise ValueError("--slim-modules needs network names, e.g. q,actor or actor")
+    return names
+
+
 def cmd_publish(args: argparse.Namespace) -> int:
     """Publish a checkpoint (optionally evaluated first, or with a results file) as a new registry revision."""
     from .registry import Registry, default_policy_kind, default_registry_dir, load_policy, parse_policy_id
@@ -78,6 +108,9 @@ def cmd_publish(args: argparse.Namespace) -> int:
         raise ValueError("give either --evaluate or --results, not both")
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.slim_modules is not None and not args.slim:
+        raise ValueError("--slim-modules chooses the networks of a slim revision; pass --slim with it")
+    modules = _slim_modules(args.slim_modules)
     registry = Registry(args.registry or default_registry_dir())
     directory = Path(args.directory)
     if not directory.is_dir():
@@ -105,8 +138,14 @@ def cmd_publish(args: argparse.Namespace) -> int:
             results = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path} is not valid JSON: {exc}") from exc
-    entry = registry.publish(directory, policy_id, results, revision=args.revision, policy_kind=kind)
+    entry = registry.publish(directory, policy_id, results, revision=args.revision, policy_kind=kind,
+                             slim=args.slim, modules=modules)
     print(f"published {entry.id} in {registry.root}: {entry.path}")
+    if entry.contents is not None:
+        held = ", ".join(entry.contents.get("modules") or [])
+        lacks = ", ".join(entry.contents.get("omitted") or []) or "nothing"
+        weight = sum(path.stat().st_size for path in entry.path.iterdir() if path.is_file())
+        print(f"{'slim' if entry.slim else 'full'} checkpoint: holds {held}, lacks {lacks}; {weight:,} bytes")
     if entry.score_mean is not None:
         print(f"d4rl normalised score {_score(entry)} over {entry.episodes} episodes ({entry.task})")
     return 0
@@ -123,6 +162,14 @@ def add_commands(subparsers: Any) -> None:
     q.add_argument("--no-shipped", action="store_true", help="leave out the registry shipped with the package")
     q.add_argument("--json", action="store_true", help="print the entries as JSON instead of a table")
     q.set_defaults(func=_guarded(cmd_registry_list))
+    q = commands.add_parser("size", help="bytes of a registry root (default: the shipped one, against its budget)")
+    q.add_argument("--registry", default=None, help="registry directory to measure (default: the shipped registry, "
+                   "yoeo_policies/pretrained/)")
+    q.add_argument("--budget-mb", type=float, default=None,
+                   help="fail (exit status 1) when the root holds this many MB (10^6 bytes) or more (default: 30 "
+                        "for the shipped registry, no budget for --registry)")
+    q.add_argument("--json", action="store_true", help="print the sizes as JSON")
+    q.set_defaults(func=_guarded(cmd_registry_size))
 
     p = subparsers.add_parser("publish", help="publish a checkpoint (with its scores) as a new registry revision")
     p.add_argument("directory", help="training output or checkpoint directory")
@@ -139,4 +186,11 @@ def add_commands(subparsers: Any) -> None:
     p.add_argument("--policy-kind", default=None, choices=["actor", "nonparametric", "bc"],
                    help="the policy that is evaluated and that load_policy(kind='auto') gives (default: actor for "
                         "a YOEO checkpoint, bc for a behaviour-cloning one)")
+    p.add_argument("--slim", action="store_true",
+                   help="publish only what the policies need: YOEO's q and actor networks without the value "
+                        "ensemble and optimiser state (~2 MB instead of ~9 MB for Adroit sizes); BC without "
+                        "optimiser state (a BC checkpoint without it is published unchanged)")
+    p.add_argument("--slim-modules", default=None,
+                   help="with --slim, for YOEO: comma-separated networks to keep, among q and actor (default "
+                        "q,actor; 'actor' for an actor-only revision)")
     p.set_defaults(func=_guarded(cmd_publish))

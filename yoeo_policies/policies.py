@@ -23,7 +23,7 @@ import torch
 
 from .algorithm import YOEOLearner
 from .bc import BCLearner, load_bc_checkpoint, save_bc_checkpoint
-from .checkpoint import CheckpointMetadata, DatasetRecord, load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointMetadata, DatasetRecord, load_checkpoint, require_modules, save_checkpoint
 from .data.adapters import IdentityAdapter, ObservationAdapter, adapter_for_space, adapter_from_json
 from .data.episodes import EpisodeDataset
 from .neighbours import NeighbourIndex, build_index
@@ -131,6 +131,8 @@ class _LearnerPolicy:
 
     #: The networks this class reads; the YOEO classes refuse a BC network (whose actor expects standardised input).
     _learner_type: type = YOEOLearner
+    #: The YOEO networks it uses; a learner from a slim checkpoint without one of them is refused.
+    _required_modules: tuple[str, ...] = ()
 
     def __init__(
         self,
@@ -146,6 +148,7 @@ class _LearnerPolicy:
             other = "BCPolicy" if isinstance(learner, BCLearner) else "ActorPolicy, NonParametricPolicy or Critic"
             raise TypeError(f"{type(self).__name__} needs a {self._learner_type.__name__}, got "
                             f"{type(learner).__name__}; use {other}")
+        require_modules(learner, self._required_modules, type(self).__name__)
         meta = CheckpointMetadata.coerce(metadata)
         default_obs, default_act = _default_spaces(learner.obs_dim, learner.act_dim)
         self.learner = learner
@@ -262,7 +265,8 @@ class _LearnerPolicy:
 
     # ------------------------------------------------------------------ checkpoints
     def save_pretrained(self, directory: str | os.PathLike[str], include_optimizer: bool = False) -> Path:
-        """Write the learner and this object's metadata as a checkpoint directory (see :mod:`.checkpoint`)."""
+        """Write the learner and this object's metadata as a checkpoint directory (see :mod:`.checkpoint`); a
+        learner loaded from a slim checkpoint is written slim again (the networks it has)."""
         return save_checkpoint(directory, self.learner, self.metadata, include_optimizer=include_optimizer)
 
 
@@ -327,7 +331,12 @@ class ActorPolicy(_Policy):
         learner: holds the actor (``learner.actor``).
         env_id / observation_space / action_space / adapter: override the values in ``metadata``.
         metadata: environment, spaces, adapter, dataset and progress, as stored in a checkpoint.
+
+    A slim checkpoint (``q`` and ``actor``, or ``actor`` alone) is enough; one without the actor is refused with
+    :class:`~yoeo_policies.checkpoint.MissingModuleError`.
     """
+
+    _required_modules = ("actor",)
 
     def _act(self, obs: torch.Tensor, as_torch: bool) -> Array:
         return self._env_actions(self.learner.actor(obs), as_torch)
@@ -384,9 +393,12 @@ class NonParametricPolicy(_Policy):
             default ``learner.config.nonparametric.index``.
         env_id / observation_space / action_space / adapter / metadata: as for :class:`ActorPolicy`; the
             adapter defaults to the dataset's.
+
+    It uses only the Q ensemble: a slim checkpoint holding ``q`` is enough.
     """
 
     max_candidates_per_pass = 1 << 16
+    _required_modules = ("q",)
 
     def __init__(
         self,
@@ -547,7 +559,12 @@ class Critic(_LearnerPolicy):
     Observations are handled as by the policies; actions are in the action space's units (mapped to the
     normalised box before the Q networks). NumPy in gives float32 NumPy out, torch in gives torch out on the
     input's device. For one observation the batch dimension is dropped.
+
+    A slim checkpoint (published without the value ensemble) gives the Q values; :meth:`value_quantiles` then
+    raises :class:`~yoeo_policies.checkpoint.MissingModuleError`, which says where the full checkpoint is.
     """
+
+    _required_modules = ("q",)
 
     def _actions_in(self, actions: Any, batch: int, is_batch: bool) -> torch.Tensor:
         act_dim = self.learner.act_dim
@@ -587,7 +604,12 @@ class Critic(_LearnerPolicy):
 
     @torch.no_grad()
     def value_quantiles(self, obs: Any, taus: Sequence[float] | Array) -> Array:
-        """``Y_e(s; tau)`` for every member and level: ``(E, B, N)`` for a batch, ``(E, N)`` for one observation."""
+        """``Y_e(s; tau)`` for every member and level: ``(E, B, N)`` for a batch, ``(E, N)`` for one observation.
+
+        Raises:
+            MissingModuleError: the critic was loaded from a slim checkpoint, which has no value ensemble.
+        """
+        require_modules(self.learner, ("value",), "Critic.value_quantiles")
         tensor, is_batch, in_device = self._observations(obs, None)
         levels = torch.as_tensor(np.asarray(taus.detach().cpu() if isinstance(taus, torch.Tensor) else taus,
                                             dtype=np.float64))

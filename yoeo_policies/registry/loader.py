@@ -10,7 +10,7 @@ from typing import Any
 
 import torch
 
-from ..checkpoint import checkpoint_algorithm, read_config
+from ..checkpoint import checkpoint_algorithm, checkpoint_modules, read_config
 from .errors import InvalidPolicyIdError, PolicyNotFoundError
 from .hub import HUB_ENV, download_snapshot, hub_allowed
 from .ids import PolicyId, parse_policy_id
@@ -107,7 +107,8 @@ def locate_policy(
 
 def default_policy_kind(directory: str | os.PathLike[str]) -> str:
     """The policy a checkpoint gives with ``kind="auto"`` when no registry entry records one: the BC policy of a
-    behaviour-cloning checkpoint, the actor of a YOEO one.
+    behaviour-cloning checkpoint, the actor of a YOEO one (the non-parametric policy of a slim YOEO checkpoint
+    that holds no actor).
 
     Args:
         directory: a checkpoint directory or a training output directory holding ``checkpoint/``.
@@ -115,7 +116,12 @@ def default_policy_kind(directory: str | os.PathLike[str]) -> str:
     Raises:
         CheckpointError: not a readable checkpoint.
     """
-    return ALGORITHM_KINDS[checkpoint_algorithm(read_config(checkpoint_dir_of(directory)))][0]
+    path = checkpoint_dir_of(directory)
+    config = read_config(path)
+    algorithm = checkpoint_algorithm(config)
+    if algorithm == "yoeo" and "actor" not in checkpoint_modules(config, path):
+        return "nonparametric"
+    return ALGORITHM_KINDS[algorithm][0]
 
 
 def load_policy(

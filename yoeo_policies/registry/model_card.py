@@ -17,6 +17,7 @@ import math
 import re
 from typing import TYPE_CHECKING, Any, Mapping
 
+from ..checkpoint import MODULE_ROLES, CheckpointContents, checkpoint_contents
 from .errors import InvalidEvalResultsError
 
 if TYPE_CHECKING:
@@ -274,6 +275,40 @@ def _fmt(value: Any, digits: int = 1) -> str:
     return "n/a" if value is None else f"{float(value):.{digits}f}"
 
 
+def contents_lines(contents: CheckpointContents) -> list[str]:
+    """The model card's ``## Contents`` section: which networks the revision holds, what it lacks and where the
+    full checkpoint was."""
+    lines = ["## Contents", ""]
+    optimizer = (" It carries optimiser state (`optimizer.safetensors`) for resuming training."
+                 if contents.optimizer_state else "")
+    if contents.algorithm == "bc":
+        lines.append(f"{'Slim revision: o' if contents.slim else 'O'}ne behaviour-cloning policy network, "
+                     f"all the BC policy needs.{optimizer or ' No optimiser state.'}")
+    elif not contents.omitted:
+        lines.append("Full checkpoint: every YOEO network (" + ", ".join(f"`{m}`" for m in contents.modules)
+                     + f"), the value ensemble for `Critic.value_quantiles` included.{optimizer}")
+    else:
+        held = ", ".join(f"`{m}`" for m in contents.modules)
+        lines.append(f"Slim revision: `model.safetensors` holds {held} only, what the published policies need, "
+                     "and no optimiser state.")
+        lines.append("")
+        lines += [f"- holds `{m}`: {MODULE_ROLES[m]}" for m in contents.modules]
+        lines += [f"- lacks `{m}`: {MODULE_ROLES[m]}" for m in contents.omitted]
+        lines.append("")
+        lines.append("Using what it lacks (value quantiles, resuming training"
+                     + (", the actor policy" if "actor" in contents.omitted else "")
+                     + (", the non-parametric policy, Q values" if "q" in contents.omitted else "")
+                     + ") raises `MissingModuleError`.")
+    full = contents.full_checkpoint
+    if full and full.get("path"):
+        model = (full.get("files") or {}).get("model.safetensors") or {}
+        digest = f" (`model.safetensors` sha256 `{model['sha256']}`, {model.get('bytes')} bytes)" \
+            if model.get("sha256") else ""
+        lines += ["", f"The full checkpoint was published from `{full['path']}`{digest}."]
+    lines.append("")
+    return lines
+
+
 def render_model_card(
     policy_id: str,
     checkpoint_config: Mapping[str, Any],
@@ -287,6 +322,7 @@ def render_model_card(
     dataset = checkpoint_config.get("dataset") or {}
     dataset_id = dataset.get("id")
     bc = checkpoint_config.get("algorithm") == "bc"
+    contents = checkpoint_contents(checkpoint_config)
     front: dict[str, Any] = {
         "library_name": "yoeo-policies",
         "pipeline_tag": "reinforcement-learning",
@@ -306,7 +342,12 @@ def render_model_card(
         kind = policy_kind or "actor (default) or nonparametric"
         description = (f"A YOEO (You Only Evaluate Once, Goo & Niekum 2021) offline RL checkpoint {where}. "
                        f"Policy kind: {kind}.")
-        usage = f"policy = load_policy({policy_id!r})  # kind='nonparametric' for the dataset-action policy"
+        if "actor" not in contents.modules:
+            usage = f"policy = load_policy({policy_id!r}, kind='nonparametric')  # this revision has no actor"
+        elif "q" not in contents.modules:
+            usage = f"policy = load_policy({policy_id!r})  # the actor; this revision has no Q ensemble"
+        else:
+            usage = f"policy = load_policy({policy_id!r})  # kind='nonparametric' for the dataset-action policy"
     lines = [
         "---", to_yaml(front).rstrip("\n"), "---", "",
         f"# {policy_id}", "",
@@ -339,6 +380,7 @@ def render_model_card(
             lines.append("- versions: " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items())))
         lines += ["- per-episode seeds and returns: `eval_results.json`", ""]
     training = checkpoint_config.get("training") or {}
+    lines += contents_lines(contents)
     lines += ["## Usage", "", "```python", "from yoeo_policies import load_policy", "",
               usage,
               "action = policy(observation)", "```", "",

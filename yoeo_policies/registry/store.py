@@ -9,8 +9,8 @@ Layout of one policy::
             model.safetensors
             eval_results.json   only when evaluation results are attached
             README.md           model card (YAML front matter with a Hugging Face model-index)
-            manifest.json       id, revision, publication date and sequence number, policy kind, sha256 and
-                                size of every other file
+            manifest.json       id, revision, publication date and sequence number, policy kind, contents
+                                (slim or full, networks held and left out), sha256 and size of every other file
         .lock               serialises publishers of this policy
 
 A revision directory is a checkpoint directory that is also a Hugging Face repository snapshot: the same folder
@@ -19,6 +19,10 @@ loads with ``ActorPolicy.from_pretrained`` and uploads with ``HfApi.upload_folde
 ``publish`` stages the revision in a hidden temporary directory next to its final place, verifies every file
 against the source checkpoint's checksums and the manifest, then renames it into place: readers see nothing or
 the complete revision. ``resolve`` verifies the manifest before handing out a path.
+
+``publish(..., slim=True)`` publishes a slim copy (:func:`yoeo_policies.checkpoint.slim_checkpoint`): YOEO's ``q``
+and ``actor`` without the value ensemble and without optimiser state, about a fifth of the full checkpoint; the
+manifest's ``contents`` and the model card say what it lacks and where the full checkpoint was.
 """
 
 from __future__ import annotations
@@ -32,11 +36,21 @@ import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Mapping
+from typing import TYPE_CHECKING, Any, Iterator, Mapping, Sequence
 
 from .._io import atomic_write_json, atomic_write_text, fsync_dir, sha256_file
 from ..bc import load_bc_checkpoint
-from ..checkpoint import CONFIG_FILE, CheckpointError, checkpoint_algorithm, load_checkpoint, read_config
+from ..checkpoint import (
+    CONFIG_FILE,
+    SLIM_MODULES,
+    CheckpointError,
+    checkpoint_algorithm,
+    checkpoint_contents,
+    checkpoint_modules,
+    load_checkpoint,
+    read_config,
+    slim_checkpoint,
+)
 from .errors import (
     PolicyNotFoundError,
     ReadOnlyRegistryError,
@@ -111,6 +125,10 @@ class RegistryEntry:
         latest: this is the revision the ``latest`` pointer names.
         derived_from: for revisions made by ``attach_results``, the revision whose checkpoint they copy.
         registry: the registry's root.
+        slim: the checkpoint holds only what its policies need (no value ensemble, no optimiser state); ``None``
+            for manifests written before the registry recorded contents.
+        contents: the manifest's ``contents`` (see :class:`~yoeo_policies.checkpoint.CheckpointContents`), or
+            ``None``.
     """
 
     id: PolicyId
@@ -131,6 +149,8 @@ class RegistryEntry:
     latest: bool = False
     derived_from: str | None = None
     registry: Path | None = field(default=None, compare=False)
+    slim: bool | None = None
+    contents: dict[str, Any] | None = field(default=None, compare=False)
 
     def read_eval_results(self) -> dict[str, Any] | None:
         """The parsed ``eval_results.json``, or ``None`` when the revision has none."""
@@ -149,6 +169,7 @@ class RegistryEntry:
             "eval_results": None if self.eval_results is None else str(self.eval_results),
             "latest": self.latest, "derived_from": self.derived_from,
             "registry": None if self.registry is None else str(self.registry),
+            "slim": self.slim, "contents": self.contents,
         }
 
 
@@ -263,6 +284,19 @@ def _kind_for(algorithm: str, kind: str | None, source: Path) -> str | None:
         raise ValueError(f"policy kind {kind!r} does not apply to {source}: it is a {algorithm!r} checkpoint, whose "
                          f"kinds are {', '.join(kinds)}")
     return kind
+
+
+#: The YOEO network each policy kind uses.
+_KIND_NEEDS = {"actor": "actor", "nonparametric": "q", "critic": "q"}
+
+
+def _check_kind_fits(kind: str | None, modules: Sequence[str], source: Path, slim: bool) -> None:
+    """Refuse to record a policy kind whose network the published checkpoint will not hold."""
+    need = _KIND_NEEDS.get(kind or "")
+    if need is not None and need not in modules:
+        how = "the slim revision would hold" if slim else f"{source} is a slim checkpoint that holds"
+        raise ValueError(f"policy kind {kind!r} needs the {'actor' if need == 'actor' else 'Q ensemble'} "
+                         f"({need!r}), but {how} {', '.join(modules)} only")
 
 
 def _verify_loadable(directory: Path, algorithm: str) -> None:
@@ -438,6 +472,7 @@ class Registry:
         except (AttributeError, TypeError) as exc:
             raise RegistryIntegrityError(f"{results_path} does not have the eval results layout ({exc})") from exc
         published = str(manifest.get("published", ""))
+        contents = manifest.get("contents") if isinstance(manifest.get("contents"), dict) else None
         return RegistryEntry(
             id=pid,
             revision=pid.revision,
@@ -457,6 +492,8 @@ class Registry:
             latest=self.latest_revision(pid) == pid.revision,
             derived_from=manifest.get("derived_from"),
             registry=self.root,
+            slim=contents.get("slim") if contents is not None else None,
+            contents=contents,
         )
 
     # ------------------------------------------------------------------ writing
@@ -473,6 +510,8 @@ class Registry:
         *,
         policy_kind: str | None = None,
         derived_from: str | None = None,
+        slim: bool = False,
+        modules: Sequence[str] | None = None,
     ) -> RegistryEntry:
         """Publish a checkpoint as a new revision, atomically.
 
@@ -486,6 +525,13 @@ class Registry:
                 ``"nonparametric"`` or ``"critic"`` for a YOEO checkpoint; a behaviour-cloning checkpoint is
                 always ``"bc"`` (the default for it).
             derived_from: id of the revision whose checkpoint this copies (set by :meth:`attach_results`).
+            slim: publish only what the policies need (:func:`~yoeo_policies.checkpoint.slim_checkpoint`): for
+                YOEO the ``q`` and ``actor`` networks (``value``, ``value_target`` and optimiser state left out,
+                tensors bit for bit), for BC the network without optimiser state. A checkpoint that holds no more
+                than that already (every BC checkpoint without optimiser state) is published unchanged. The
+                shipped registry holds slim revisions.
+            modules: with ``slim``, for YOEO: the networks to keep, a non-empty subset of ``("q", "actor")``
+                (``["actor"]`` for an actor-only revision).
 
         Returns:
             the new, verified entry; the ``latest`` pointer names it.
@@ -496,7 +542,8 @@ class Registry:
             InvalidPolicyIdError: unsafe or malformed id or revision (also ``"latest"``, which is reserved).
             CheckpointError: the source is not a complete, intact checkpoint.
             InvalidEvalResultsError: malformed results, or results for another task.
-            ValueError: a policy kind of another algorithm than the checkpoint's.
+            ValueError: a policy kind of another algorithm than the checkpoint's, or one whose network the
+                revision would not hold; ``modules`` without ``slim`` or for a BC checkpoint.
         """
         self._writable(f"publish {policy_id}")
         pid = parse_policy_id(policy_id)
@@ -512,6 +559,28 @@ class Registry:
         config, names = _checkpoint_files(source)
         algorithm = checkpoint_algorithm(config)
         policy_kind = _kind_for(algorithm, policy_kind, source)
+        if modules is not None and not slim:
+            raise ValueError("modules= chooses the networks of a slim revision; pass slim=True with it")
+        if modules is not None and algorithm != "yoeo":
+            raise ValueError(f"{source} is a behaviour-cloning checkpoint with one network; modules= applies to "
+                             "YOEO checkpoints only")
+        if modules is not None and (isinstance(modules, str) or not modules
+                                    or not set(modules) <= set(SLIM_MODULES)):
+            raise ValueError(f"modules= must be a non-empty subset of {', '.join(SLIM_MODULES)} (the networks a "
+                             f"slim revision can keep), got {modules!r}")
+        contents = checkpoint_contents(config, source)
+        copy_as_is = True
+        if algorithm == "yoeo":
+            held = checkpoint_modules(config, source)
+            keep = tuple(name for name in held if name in (SLIM_MODULES if modules is None else modules))
+            if slim:
+                lacking = sorted(set(SLIM_MODULES if modules is None else modules) - set(held))
+                if lacking and modules is not None:
+                    raise CheckpointError(f"{source} holds {', '.join(held)} only, not {', '.join(lacking)}")
+                copy_as_is = contents.slim and keep == held
+            _check_kind_fits(policy_kind, keep if slim else held, source, slim and not copy_as_is)
+        elif slim:
+            copy_as_is = contents.slim
         payload = None if eval_results is None else eval_results_payload(eval_results, config.get("env_id"))
 
         policy_dir = self._policy_dir(pid)
@@ -529,9 +598,13 @@ class Registry:
             full_id = pid.with_revision(revision)
             staging = Path(tempfile.mkdtemp(prefix=f".{revision}.", suffix=".tmp", dir=policy_dir))
             try:
-                for name in names:
-                    _copy_durably(source / name, staging / name)
-                _checkpoint_files(staging)
+                if copy_as_is:
+                    for name in names:
+                        _copy_durably(source / name, staging / name)
+                    _checkpoint_files(staging)
+                else:
+                    slim_checkpoint(source, staging, modules=keep if algorithm == "yoeo" else None)
+                    config, _ = _checkpoint_files(staging)
                 _verify_loadable(staging, algorithm)
                 if payload is not None:
                     payload["policy_id"] = str(full_id)
@@ -550,6 +623,7 @@ class Registry:
                     "env_id": config.get("env_id"),
                     "dataset": dataset.get("id"),
                     "derived_from": derived_from,
+                    "contents": checkpoint_contents(config, staging).to_json(),
                     "files": {name: _file_entry(path) for name, path in _files_of(staging).items()},
                 }
                 atomic_write_json(staging / MANIFEST_FILE, manifest)
