@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import time
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -53,7 +52,7 @@ from .data.episodes import EpisodeDataset
 from .nn import DeterministicActor
 from .resume import resume_path
 from .trainer import (DEFAULT_CHECKPOINT_INTERVAL_S, STOP_COMPLETE, MetricsLog, StagedRun, StepFn, action_bounds,
-                      check_limits, drive_run, normalise_actions, resolve_device, seed_everything)
+                      normalise_actions, resolve_device, run_within_limits, seed_everything)
 
 if TYPE_CHECKING:
     from .policies import BCPolicy
@@ -376,16 +375,11 @@ def train_bc(
             dataset or configuration (:class:`~yoeo_policies.resume.ResumeMismatchError`, naming the field).
         FileExistsError / FileNotFoundError / ResumeError: see :class:`~yoeo_policies.trainer.YOEORun`.
     """
-    started = time.perf_counter()
-    check_limits(out_dir, time_limit_s, checkpoint_interval_s, stop_after_steps)
-    run = BCRun(dataset, config, out_dir, device, observation_space, action_space, env_id, progress,
-                resume=resume, overwrite=overwrite)
-    try:
-        reason = drive_run(run, time_limit_s=time_limit_s, checkpoint_interval_s=checkpoint_interval_s,
-                           stop_after_steps=stop_after_steps, started=started)
-    finally:
-        run.close()
-    return run.finish() if reason == STOP_COMPLETE else run.stopped(reason)
+    return run_within_limits(
+        lambda: BCRun(dataset, config, out_dir, device, observation_space, action_space, env_id, progress,
+                      resume=resume, overwrite=overwrite),
+        out_dir, time_limit_s=time_limit_s, checkpoint_interval_s=checkpoint_interval_s,
+        stop_after_steps=stop_after_steps)
 
 
 @torch.no_grad()

@@ -34,8 +34,7 @@ from .bc import BCConfig, BCRun
 from .config import YOEOConfig
 from .data.episodes import EpisodeDataset
 from .resume import resume_path
-from .trainer import (DEFAULT_CHECKPOINT_INTERVAL_S, STOP_COMPLETE, STOP_STEP_LIMIT, STOP_TIME_LIMIT, YOEORun,
-                      resolve_device)
+from .trainer import DEFAULT_CHECKPOINT_INTERVAL_S, STOP_COMPLETE, CallLimits, YOEORun, check_limits, resolve_device
 
 PLAN_FORMAT = "yoeo-train-suite"
 PLAN_VERSION = 1
@@ -223,12 +222,7 @@ def train_suite(
             :class:`~yoeo_policies.trainer.YOEORun` / :class:`~yoeo_policies.bc.BCRun` raise.
     """
     started = time.perf_counter()
-    if time_limit_s is not None and not time_limit_s >= 0:
-        raise ValueError(f"time_limit_s must be >= 0 seconds, got {time_limit_s}")
-    if not checkpoint_interval_s > 0:
-        raise ValueError(f"checkpoint_interval_s must be > 0 seconds, got {checkpoint_interval_s}")
-    if stop_after_steps is not None and stop_after_steps < 0:
-        raise ValueError(f"stop_after_steps must be >= 0, got {stop_after_steps}")
+    check_limits(out_dir, time_limit_s, checkpoint_interval_s, stop_after_steps)
     if resume and overwrite:
         raise ValueError("resume and overwrite exclude each other")
     plan.validate()
@@ -249,38 +243,30 @@ def train_suite(
     total = sum(m.total_steps for m in members)
     bar = tqdm(total=total, initial=sum(m.steps_done for m in members), desc="suite", unit="step",
                disable=not progress, dynamic_ncols=True, mininterval=1.0)
-    deadline = None if time_limit_s is None else started + time_limit_s
+    limits = CallLimits(time_limit_s, stop_after_steps, started)
     next_save = time.perf_counter() + checkpoint_interval_s
-    budget = stop_after_steps
     reason = STOP_COMPLETE
     steps_this_call = 0
     try:
         while active:
-            now = time.perf_counter()
-            if deadline is not None and now >= deadline:
-                reason = STOP_TIME_LIMIT
+            reached = limits.reached()
+            if reached is not None:
+                reason = reached
                 break
-            if budget is not None and budget <= 0:
-                reason = STOP_STEP_LIMIT
-                break
-            if now >= next_save:
+            if time.perf_counter() >= next_save:
                 for member in active:
                     member.save_resume_point()
                 next_save = time.perf_counter() + checkpoint_interval_s
             for member in list(active):
-                chunk = plan.chunk_steps if budget is None else min(plan.chunk_steps, budget)
-                if chunk <= 0:
+                if limits.reached() is not None:
                     break
-                taken = member.advance(chunk, deadline)
+                taken = member.advance(limits.allow(plan.chunk_steps), limits.deadline)
                 steps_this_call += taken
-                if budget is not None:
-                    budget -= taken
+                limits.spend(taken)
                 bar.update(taken)
                 if member.run is not None and member.run.done:
                     member.finish()
                     active.remove(member)
-                if deadline is not None and time.perf_counter() >= deadline:
-                    break
         for member in active:  # only a limit leaves runs unfinished
             member.save_resume_point()
             member.status = reason

@@ -635,6 +635,41 @@ def check_limits(out_dir: Any, time_limit_s: float | None, checkpoint_interval_s
                          "resume point written there")
 
 
+class CallLimits:
+    """The limits of one call: a wall-clock deadline and a step budget, either of which may be absent.
+
+    Args:
+        time_limit_s: seconds after ``started`` at which the call stops (``None``: no deadline).
+        stop_after_steps: steps the call may run (``None``: no budget).
+        started: a ``time.perf_counter()`` value (default now).
+    """
+
+    def __init__(self, time_limit_s: float | None, stop_after_steps: int | None,
+                 started: float | None = None) -> None:
+        started = time.perf_counter() if started is None else started
+        self.deadline = None if time_limit_s is None else started + time_limit_s
+        self.budget = stop_after_steps
+
+    def reached(self) -> str | None:
+        """``"time_limit"`` or ``"step_limit"`` once a limit is reached, else ``None``."""
+        if self.deadline is not None and time.perf_counter() >= self.deadline:
+            return STOP_TIME_LIMIT
+        if self.budget is not None and self.budget <= 0:
+            return STOP_STEP_LIMIT
+        return None
+
+    def allow(self, steps: int | None) -> int | None:
+        """How many of ``steps`` (``None``: unbounded) the budget still allows."""
+        if self.budget is None:
+            return steps
+        return self.budget if steps is None else min(steps, self.budget)
+
+    def spend(self, steps: int) -> None:
+        """Count ``steps`` against the budget."""
+        if self.budget is not None:
+            self.budget -= steps
+
+
 def drive_run(run: ResumableRun, *, time_limit_s: float | None = None,
               checkpoint_interval_s: float = DEFAULT_CHECKPOINT_INTERVAL_S, stop_after_steps: int | None = None,
               started: float | None = None) -> str:
@@ -642,32 +677,41 @@ def drive_run(run: ResumableRun, *, time_limit_s: float | None = None,
     ``time.perf_counter()`` value, default now) have passed (``"time_limit"``) or ``stop_after_steps`` steps of
     this call have run (``"step_limit"``). A run with an out dir writes a resume point every
     ``checkpoint_interval_s`` seconds and when a limit stops it. Returns the reason."""
-    started = time.perf_counter() if started is None else started
-    deadline = None if time_limit_s is None else started + time_limit_s
+    limits = CallLimits(time_limit_s, stop_after_steps, started)
     saving = run.out_path is not None
     next_save = time.perf_counter() + checkpoint_interval_s if saving else math.inf
-    budget = stop_after_steps
     reason = STOP_COMPLETE
     while not run.done:
-        now = time.perf_counter()
-        if deadline is not None and now >= deadline:
-            reason = STOP_TIME_LIMIT
+        reached = limits.reached()
+        if reached is not None:
+            reason = reached
             break
-        if budget is not None and budget <= 0:
-            reason = STOP_STEP_LIMIT
-            break
-        if now >= next_save:
+        if time.perf_counter() >= next_save:
             run.save_resume_point()
             next_save = time.perf_counter() + checkpoint_interval_s
         # advance() runs at least one step, so that the loop makes progress however short the interval
-        stop_at = min(math.inf if deadline is None else deadline, next_save)
+        stop_at = min(math.inf if limits.deadline is None else limits.deadline, next_save)
         before = run.steps_done
-        run.advance(budget, None if math.isinf(stop_at) else stop_at)
-        if budget is not None:
-            budget -= run.steps_done - before
+        run.advance(limits.allow(None), None if math.isinf(stop_at) else stop_at)
+        limits.spend(run.steps_done - before)
     if reason != STOP_COMPLETE and saving:
         run.save_resume_point()
     return reason
+
+
+def run_within_limits(open_run: Callable[[], StagedRun], out_dir: Any, *, time_limit_s: float | None,
+                      checkpoint_interval_s: float, stop_after_steps: int | None) -> Any:
+    """Check the limits, open the run (set-up counts against ``time_limit_s``), drive it with :func:`drive_run`
+    and return its :meth:`~StagedRun.finish` result, or its :meth:`~StagedRun.stopped` result at a limit."""
+    started = time.perf_counter()
+    check_limits(out_dir, time_limit_s, checkpoint_interval_s, stop_after_steps)
+    run = open_run()
+    try:
+        reason = drive_run(run, time_limit_s=time_limit_s, checkpoint_interval_s=checkpoint_interval_s,
+                           stop_after_steps=stop_after_steps, started=started)
+    finally:
+        run.close()
+    return run.finish() if reason == STOP_COMPLETE else run.stopped(reason)
 
 
 def train(
@@ -713,16 +757,11 @@ def train(
     Raises:
         see :class:`YOEORun`.
     """
-    started = time.perf_counter()
-    check_limits(out_dir, time_limit_s, checkpoint_interval_s, stop_after_steps)
-    run = YOEORun(dataset, config, out_dir, device, observation_space, action_space, progress, env_id,
-                  resume=resume, overwrite=overwrite)
-    try:
-        reason = drive_run(run, time_limit_s=time_limit_s, checkpoint_interval_s=checkpoint_interval_s,
-                           stop_after_steps=stop_after_steps, started=started)
-    finally:
-        run.close()
-    return run.finish() if reason == STOP_COMPLETE else run.stopped(reason)
+    return run_within_limits(
+        lambda: YOEORun(dataset, config, out_dir, device, observation_space, action_space, progress, env_id,
+                        resume=resume, overwrite=overwrite),
+        out_dir, time_limit_s=time_limit_s, checkpoint_interval_s=checkpoint_interval_s,
+        stop_after_steps=stop_after_steps)
 
 
 def _finite(obj: Any) -> Any:
