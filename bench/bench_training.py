@@ -26,6 +26,7 @@ from yoeo_policies.capture import CapturedStep
 from yoeo_policies.config import YOEOConfig
 from yoeo_policies.data.episodes import Episode, EpisodeDataset
 from yoeo_policies.data.nstep import NStepSampler
+from yoeo_policies.trainer import cuda_matmul_tf32
 
 
 def random_dataset(obs_dim: int, act_dim: int, transitions: int, seed: int = 0) -> EpisodeDataset:
@@ -151,6 +152,9 @@ def main() -> None:
     parser.add_argument("--skip-naive", action="store_true")
     parser.add_argument("--variants", nargs="+", default=None, choices=sorted(VARIANTS),
                         help="our step variants (default: eager, graph, compile+graph on CUDA; eager on the CPU)")
+    parser.add_argument("--tf32", nargs="+", default=None, choices=["off", "on"],
+                        help="CUDA matmuls of our variants in full float32 and/or TF32 (default: both on CUDA; the "
+                             "straightforward baseline always runs in float32)")
     parser.add_argument("--json", default=None, help="also write the rows to this JSON file")
     args = parser.parse_args()
     device = torch.device(args.device)
@@ -169,26 +173,29 @@ def main() -> None:
         add("straightforward (module per member, loop)", "stage 2", timed(lambda: naive.stage2(sampler.sample(100, 5)), steps, device))
 
     variants = args.variants or (["eager", "graph", "compile+graph"] if device.type == "cuda" else ["eager"])
+    precisions = args.tf32 or (["off", "on"] if device.type == "cuda" else ["off"])
     for variant in variants:
-        compiled, capture = VARIANTS[variant]
-        learner = YOEOLearner(args.obs_dim, args.act_dim, YOEOConfig()).to(device)
-        learner.make_optimizers(capturable=capture)
-        if compiled:
-            learner.compile_losses()
-        name = "yoeo-policies batched" + (" + compiled losses" if compiled else "") + (
-            " + CUDA graph" if capture else " (eager)")
-        s1 = CapturedStep(lambda: learner.value_step(sampler.sample(100, 5)), capture=capture)
-        add(name, "stage 1", timed(s1, steps, device))
-        s2 = CapturedStep(lambda: learner.action_value_step(sampler.sample(100, 5)), capture=capture)
-        add(name, "stage 2", timed(s2, steps, device))
+        for precision in precisions:
+            compiled, capture = VARIANTS[variant]
+            with cuda_matmul_tf32(precision == "on"):
+                learner = YOEOLearner(args.obs_dim, args.act_dim, YOEOConfig()).to(device)
+                learner.make_optimizers(capturable=capture)
+                if compiled:
+                    learner.compile_losses()
+                name = "yoeo-policies batched" + (" + compiled losses" if compiled else "") + (
+                    " + CUDA graph" if capture else " (eager)") + (" + TF32" if precision == "on" else "")
+                s1 = CapturedStep(lambda: learner.value_step(sampler.sample(100, 5)), capture=capture)
+                add(name, "stage 1", timed(s1, steps, device))
+                s2 = CapturedStep(lambda: learner.action_value_step(sampler.sample(100, 5)), capture=capture)
+                add(name, "stage 2", timed(s2, steps, device))
 
     gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU x{torch.get_num_threads()} threads"
     print(f"\nYOEO training step, obs {args.obs_dim}, act {args.act_dim}, batch 100 x 5 members, device: {gpu}, "
           f"torch {torch.__version__}, {steps} timed steps\n")
-    print(f"| {'implementation':<44} | {'stage':<7} | {'ms/step':>8} | {'h per 1M':>8} |")
-    print(f"|{'-' * 46}|{'-' * 9}|{'-' * 10}|{'-' * 10}|")
+    print(f"| {'implementation':<60} | {'stage':<7} | {'ms/step':>8} | {'h per 1M':>8} |")
+    print(f"|{'-' * 62}|{'-' * 9}|{'-' * 10}|{'-' * 10}|")
     for r in rows:
-        print(f"| {r['implementation']:<44} | {r['stage']:<7} | {r['ms_per_step']:8.3f} | {r['hours_per_1M']:8.2f} |")
+        print(f"| {r['implementation']:<60} | {r['stage']:<7} | {r['ms_per_step']:8.3f} | {r['hours_per_1M']:8.2f} |")
     if args.json:
         with open(args.json, "w") as handle:
             json.dump({"device": gpu, "rows": rows}, handle, indent=2)

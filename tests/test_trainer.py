@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from yoeo_policies import YOEOConfig, train
+from yoeo_policies import BCConfig, YOEOConfig, train
 from yoeo_policies.data import collect_hopper_dataset, contextual_bandit_dataset
 from yoeo_policies.data.synthetic import contextual_bandit_best_action, contextual_bandit_reward
 from yoeo_policies.policies import ActorPolicy, NonParametricPolicy, policies_from_learner
@@ -87,3 +87,23 @@ def test_training_refuses_actions_outside_the_action_space():
     narrow = gym.spaces.Box(-0.5, 0.5, (1,), np.float32)
     with pytest.raises(ValueError, match="outside the action bounds"):
         train(dataset, tiny_config(1), device="cpu", progress=False, action_space=narrow)
+
+
+def test_stage_steps_run_with_the_configured_cuda_matmul_precision_and_restore_it():
+    """``tf32`` holds while a stage's steps (and its capture) run; the caller's setting comes back afterwards."""
+    from yoeo_policies.trainer import MetricsLog, StageRunner
+
+    seen = []
+
+    def step():
+        seen.append(torch.backends.cuda.matmul.allow_tf32)
+        return {"loss": torch.zeros(())}
+
+    before = torch.backends.cuda.matmul.allow_tf32
+    for tf32 in (True, False):
+        config = YOEOConfig(tf32=tf32, capture="none", log_interval=2)
+        runner = StageRunner("stage1", step, 3, config, torch.device("cpu"), MetricsLog(None))
+        assert runner.advance()
+        assert seen[-3:] == [tf32] * 3
+        assert torch.backends.cuda.matmul.allow_tf32 == before
+    assert YOEOConfig().tf32 and BCConfig().tf32

@@ -78,6 +78,7 @@ class BCConfig:
     observation_std_eps: float = 1e-3  # added to each feature's std before dividing (CORL)
     seed: int = 0  # seeds Python, NumPy and torch: initial weights and minibatches
     capture: Literal["auto", "cuda-graph", "none"] = "auto"  # CUDA-graph the training step on CUDA
+    tf32: bool = True  # CUDA float32 matmuls on TF32 tensor cores, as TensorFlow (the authors') does by default
     log_interval: int = 1000  # steps between logged metrics (the only host reads of the loss)
 
     def __post_init__(self) -> None:

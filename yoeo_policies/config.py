@@ -79,6 +79,7 @@ class YOEOConfig:
     nonparametric: NonParametricConfig = field(default_factory=NonParametricConfig)
     capture: Literal["auto", "cuda-graph", "none"] = "auto"  # CUDA-graph the training step on CUDA
     compile_losses: bool | Literal["auto"] = "auto"  # torch.compile the losses; "auto": on CUDA (faster there)
+    tf32: bool = True  # CUDA float32 matmuls on TF32 tensor cores, as TensorFlow (the authors') does by default
     log_interval: int = 1000  # steps between logged metrics
     diagnostics_states: int = 5000  # dataset states used for the Monte-Carlo diagnostics
 

@@ -8,6 +8,7 @@ run with an output directory writes a resume point (``OUT/resume/``, see :mod:`y
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import math
@@ -16,7 +17,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Protocol
+from typing import Any, Callable, Iterator, Mapping, Protocol
 
 import numpy as np
 import torch
@@ -164,6 +165,19 @@ class LoopSettings(Protocol):
 
     capture: str  # "auto", "cuda-graph" or "none"
     log_interval: int  # steps between logged metrics
+    tf32: bool  # CUDA float32 matmuls on TF32 tensor cores
+
+
+@contextlib.contextmanager
+def cuda_matmul_tf32(enabled: bool) -> Iterator[None]:
+    """CUDA float32 matmuls on TF32 tensor cores (``enabled``) or in full float32 while inside; CPU math and
+    the caller's own setting are left as they were."""
+    previous = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = enabled
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = previous
 
 
 StepFn = Callable[[], dict[str, torch.Tensor]]
@@ -210,7 +224,8 @@ class StageRunner:
 
     def advance(self, max_steps: int | None = None, deadline: float | None = None) -> bool:
         """Run up to ``max_steps`` more steps (all that remain when ``None``), stopping early once
-        ``time.perf_counter()`` reaches ``deadline``; returns :attr:`done`.
+        ``time.perf_counter()`` reaches ``deadline``; returns :attr:`done`. The steps (and the graph capture) run
+        with CUDA matmuls in TF32 as ``config.tf32`` says.
 
         At least one step runs (unless ``max_steps`` is 0 or the stage is done), so that a driver always makes
         progress; the first chunk of a captured stage runs at least the capture's warm-up steps (3).
@@ -223,18 +238,19 @@ class StageRunner:
         start = time.perf_counter()
         budget = self.steps - self.steps_done if max_steps is None else min(max_steps, self.steps - self.steps_done)
         ran = 0
-        if self._step is None:
-            if self.progress:
-                self._bar = tqdm(total=self.steps, initial=self.steps_done, desc=self.name, unit="step",
-                                 dynamic_ncols=True, mininterval=1.0)
-            self._mark = (start, self.steps_done)
-            self._step = CapturedStep(self.step_fn, capture=self.capture, on_warmup=self._after_step)
-            ran = self._step.steps_done
-        while ran < budget:
-            if deadline is not None and ran and time.perf_counter() >= deadline:
-                break
-            self._after_step(self._step())
-            ran += 1
+        with cuda_matmul_tf32(self.config.tf32):
+            if self._step is None:
+                if self.progress:
+                    self._bar = tqdm(total=self.steps, initial=self.steps_done, desc=self.name, unit="step",
+                                     dynamic_ncols=True, mininterval=1.0)
+                self._mark = (start, self.steps_done)
+                self._step = CapturedStep(self.step_fn, capture=self.capture, on_warmup=self._after_step)
+                ran = self._step.steps_done
+            while ran < budget:
+                if deadline is not None and ran and time.perf_counter() >= deadline:
+                    break
+                self._after_step(self._step())
+                ran += 1
         if self.done:
             self._close_stage()
         self.seconds += time.perf_counter() - start
