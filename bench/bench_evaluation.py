@@ -5,8 +5,10 @@
 
 Warp rows report initialisation (model upload, kernel compile or cache load, graph capture) apart
 from the run; the first Warp row of a process also pays the kernel load for that model. Gymnasium
-rows use ``AsyncVectorEnv`` with one worker per CPU core (``--num-envs``). Policies are fixed random
-linear torch policies (``tanh(obs @ W)``), so episodes have realistic lengths only for ``--max-steps``.
+rows use ``AsyncVectorEnv`` with one worker per CPU core (``--num-envs``). ``--policies linear`` (default) uses
+fixed random linear torch policies (``tanh(obs @ W)``), whose Hopper and Walker2d episodes end after a few steps;
+``--policies sac`` uses the SAC behaviour actors shipped with the package for the locomotion tasks (the medium and
+expert snapshots in turn, mean actions), whose episodes have the lengths trained policies give.
 """
 
 from __future__ import annotations
@@ -43,6 +45,31 @@ class LinearPolicy:
         return torch.tanh(obs.to(torch.float32) @ weight)
 
 
+class BehaviourActorPolicy:
+    """A shipped SAC behaviour actor's mean action (``tanh`` of the Gaussian's mean), on the device it is asked on."""
+
+    def __init__(self, env_id: str, role: str) -> None:
+        from yoeo_policies.generation.locomotion import SHIPPED_BEHAVIOUR_DIR
+        from yoeo_policies.online import load_behaviour
+
+        self.actor = load_behaviour(SHIPPED_BEHAVIOUR_DIR / f"{env_id}-seed0").actor(role)
+        self._on: dict[torch.device, torch.nn.Module] = {}
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+        if isinstance(obs, np.ndarray):
+            return self.actor.mode(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+        actor = self._on.setdefault(obs.device, self.actor.to(obs.device))
+        return actor.mode(obs.to(torch.float32))
+
+
+def make_policies(kind: str, task, k: int) -> dict:
+    """``k`` policies of ``kind`` (``linear`` or ``sac``) for ``task``."""
+    if kind == "linear":
+        return {f"p{j}": LinearPolicy(task.obs_dim, task.act_dim, j) for j in range(k)}
+    return {f"p{j}": BehaviourActorPolicy(task.env_id, ("expert", "medium")[j % 2]) for j in range(k)}
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=DEFAULT_TASKS,
@@ -54,6 +81,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--backends", nargs="+", default=["warp", "gymnasium"], choices=["warp", "gymnasium"])
     parser.add_argument("--device", default=None, help="Warp device (default: CUDA if available, else cpu)")
     parser.add_argument("--num-envs", type=int, default=None, help="gymnasium sub-envs (default: CPU cores)")
+    parser.add_argument("--policies", default="linear", choices=["linear", "sac"],
+                        help="random linear policies, or the shipped SAC behaviour actors (locomotion only)")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
     args = parser.parse_args(argv)
 
@@ -62,12 +91,12 @@ def main(argv: list[str] | None = None) -> None:
         task = get_task(name)
         if "warp" in args.backends:
             for k in args.packed:
-                policies = {f"p{j}": LinearPolicy(task.obs_dim, task.act_dim, j) for j in range(k)}
+                policies = make_policies(args.policies, task, k)
                 results = evaluate_many(policies, task, episodes=args.episodes, backend="warp",
                                         device=args.device, max_episode_steps=args.max_steps, progress=False)
                 rows.append(_row(task.env_id, f"warp ({results[0].device})", k, results))
         if "gymnasium" in args.backends:
-            policies = {"p0": LinearPolicy(task.obs_dim, task.act_dim, 0)}
+            policies = make_policies(args.policies, task, 1)
             results = evaluate_many(policies, task, episodes=args.episodes, backend="gymnasium",
                                     num_envs=args.num_envs, max_episode_steps=args.max_steps, progress=False)
             rows.append(_row(task.env_id, f"gymnasium ({results[0].device})", 1, results))
