@@ -38,6 +38,7 @@ __all__ = [
     "iter_manifests",
     "load_manifest",
     "manifests_dir",
+    "regenerate_command",
     "save_manifest",
 ]
 
@@ -297,6 +298,26 @@ class DatasetManifest:
             raise ManifestError(f"{where}: {exc}") from exc
         except TypeError as exc:
             raise ManifestError(f"{where}: {exc}") from exc
+
+
+_VARIANT = re.compile(rf"^(?P<base>{DATASET_NAMESPACE}/[a-z0-9]+/[a-z0-9]+(?:-[a-z0-9]+)*?)"
+                      r"(?:-(?P<tiny>tiny)|-n(?P<size>\d+))?-v(?P<version>\d+)$")
+
+
+def regenerate_command(dataset_id: str) -> str | None:
+    """The ``yoeo datasets generate`` command that makes a generated dataset again, or ``None`` for an id that is
+    not a generated one: ``yoeo-gen/door/human-v0`` -> ``yoeo datasets generate yoeo-gen/door/human-v0``; the
+    tiny and size variants (``...-tiny-v0``, ``...-n5000-v0``) add ``--tiny`` / ``--size 5000`` to their
+    manifest's id."""
+    match = _VARIANT.match(str(dataset_id))
+    if match is None:
+        return None
+    base = f"{match['base']}-v{match['version']}"
+    if match["tiny"]:
+        return f"yoeo datasets generate {base} --tiny"
+    if match["size"]:
+        return f"yoeo datasets generate {base} --size {int(match['size'])}"
+    return f"yoeo datasets generate {base}"
 
 
 def _merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:

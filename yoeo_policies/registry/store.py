@@ -512,6 +512,7 @@ class Registry:
         derived_from: str | None = None,
         slim: bool = False,
         modules: Sequence[str] | None = None,
+        card_notes: Sequence[str] = (),
     ) -> RegistryEntry:
         """Publish a checkpoint as a new revision, atomically.
 
@@ -532,6 +533,8 @@ class Registry:
                 shipped registry holds slim revisions.
             modules: with ``slim``, for YOEO: the networks to keep, a non-empty subset of ``("q", "actor")``
                 (``["actor"]`` for an actor-only revision).
+            card_notes: Markdown lines the model card shows after its evaluation section (e.g. results of other
+                seeds); a revision made later by :meth:`attach_results` does not carry them.
 
         Returns:
             the new, verified entry; the ``latest`` pointer names it.
@@ -611,7 +614,7 @@ class Registry:
                     payload["checkpoint_files"] = config["files"]
                     atomic_write_json(staging / EVAL_RESULTS_FILE, payload)
                 atomic_write_text(staging / MODEL_CARD_FILE, render_model_card(
-                    str(full_id), config, payload, policy_kind, derived_from))
+                    str(full_id), config, payload, policy_kind, derived_from, notes=list(card_notes)))
                 dataset = config.get("dataset") or {}
                 manifest = {
                     "format": {"name": MANIFEST_FORMAT, "version": MANIFEST_VERSION},

@@ -1,0 +1,181 @@
+"""``yoeo suite-evaluate`` / ``suite-report`` / ``suite-publish`` on a tiny suite: two YOEO and two BC runs on a
+tiny Hopper-v5 dataset (a pack, named like a generated dataset), evaluated with the gymnasium backend for two short
+episodes: result files, skip-if-done, the per-dataset table against the paper, the chart, the registry round trip
+and clear errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import statistics
+
+import numpy as np
+import pytest
+
+from yoeo_policies import load_policy
+from yoeo_policies.cli import _load_dataset, dataset_spaces, main
+from yoeo_policies.data.pack import write_pack
+from yoeo_policies.data.synthetic import collect_hopper_dataset
+from yoeo_policies.policies import ActorPolicy, BCPolicy, DatasetError, NonParametricPolicy
+from yoeo_policies.suite import SuitePlan, SuiteRunSpec, train_suite
+from yoeo_policies.suite_eval import (EvalOptions, SuiteEvalError, dataset_score, evaluate_suite, is_current,
+                                      read_eval)
+from yoeo_policies.suite_report import PAPER_TABLE1, build_report, d4rl_name, published_name
+
+from test_train_resume import tiny_bc, tiny_yoeo
+
+DATASET_ID = "yoeo-gen/hopper/medium-tiny-v0"
+EVAL = dict(episodes=2, backend="gymnasium", max_episode_steps=40, num_envs=1, progress=False)
+RUNS = ("hopper-yoeo-s0", "hopper-yoeo-s1", "hopper-bc-s0", "hopper-bc-s1")
+
+
+def _overrides(config) -> dict:
+    return {k: v for k, v in config.to_dict().items() if k != "seed"}
+
+
+@pytest.fixture(scope="module")
+def data():
+    """400 Hopper-v5 transitions, named as the tiny variant of a generated dataset (as a pack of it would be)."""
+    raw = collect_hopper_dataset(num_steps=400, seed=0)
+    return dataclasses.replace(raw, dataset_id=DATASET_ID,
+                               metadata={**raw.metadata, "loaded_from": {"format": "minari", "id": DATASET_ID}})
+
+
+@pytest.fixture(scope="module")
+def suite(data, tmp_path_factory):
+    """A trained and evaluated suite: OUT with four finished runs and one recorded as unfinished."""
+    root = tmp_path_factory.mktemp("suite_eval")
+    write_pack(data, root / "pack")
+    spec = f"pack:{root / 'pack'}"
+    yoeo, bc = _overrides(tiny_yoeo(8)), _overrides(tiny_bc(8))
+    plan = SuitePlan([SuiteRunSpec(RUNS[0], spec, "yoeo", 0, yoeo), SuiteRunSpec(RUNS[1], spec, "yoeo", 1, yoeo),
+                      SuiteRunSpec(RUNS[2], spec, "bc", 0, bc), SuiteRunSpec(RUNS[3], spec, "bc", 1, bc)],
+                     chunk_steps=50)
+    out = root / "out"
+    train_suite(plan, out, "cpu", load_dataset=lambda s: _load_dataset(s, False), spaces_for=dataset_spaces,
+                progress=False)
+    status = json.loads((out / "suite.json").read_text())  # a run a time limit stopped, with no checkpoint yet
+    status["runs"].append({**status["runs"][0], "name": "hopper-yoeo-s2", "seed": 2, "status": "time_limit",
+                           "out_dir": str(out / "hopper-yoeo-s2")})
+    (out / "suite.json").write_text(json.dumps(status))
+    result = evaluate_suite(out, **EVAL)
+    return out, result
+
+
+def test_every_policy_is_evaluated_once_in_one_batch_then_skipped(suite, data):
+    out, result = suite
+    assert [(p.run, p.kind, p.status) for p in result.policies] == [
+        (RUNS[0], "actor", "evaluated"), (RUNS[0], "nonparametric", "evaluated"),
+        (RUNS[1], "actor", "evaluated"), (RUNS[1], "nonparametric", "evaluated"),
+        (RUNS[2], "bc", "evaluated"), (RUNS[3], "bc", "evaluated")]
+    assert any("hopper-yoeo-s2" in note and "no checkpoint" in note for note in result.notes)
+    for run, kinds in ((RUNS[0], ("actor", "nonparametric")), (RUNS[2], ("bc",))):
+        assert sorted(p.name for p in (out / run / "eval").glob("*.json")) == sorted(
+            [f"{k}.json" for k in kinds] + ["dataset.json"])
+        for kind in kinds:
+            payload = read_eval(out / run / "eval" / f"{kind}.json")
+            block = payload["suite_eval"]
+            assert (block["run"], block["kind"], block["dataset"]["id"]) == (run, kind, DATASET_ID)
+            assert block["options"] == {"episodes": 2, "seed": 0, "backend": "gymnasium", "max_episode_steps": 40}
+            assert payload["summary"]["episodes"] == 2 and payload["packed_policies"] == 6, "one call per task"
+            config = json.loads((out / run / "checkpoint" / "config.json").read_text())
+            assert is_current(payload, EvalOptions(2, 0, "gymnasium", 40), config["files"])
+            assert not is_current(payload, EvalOptions(3, 0, "gymnasium", 40), config["files"])
+    info = read_eval(out / RUNS[0] / "eval" / "dataset.json")
+    assert (info["id"], info["sha256"]) == (DATASET_ID, data.sha256())
+    assert info["score"] == pytest.approx(dataset_score(DATASET_ID, data.sha256(), "Hopper-v5", data)["score"])
+
+    before = {p: p.read_bytes() for p in out.glob("*/eval/*.json")}
+    again = evaluate_suite(out, **EVAL)
+    assert {p.status for p in again.policies} == {"skipped"} and len(again.policies) == 6
+    assert {p: p.read_bytes() for p in out.glob("*/eval/*.json")} == before
+
+    assert main(["suite-evaluate", str(out), "--runs", RUNS[2], "--force", "--episodes", "2", "--backend",
+                 "gymnasium", "--max-episode-steps", "40", "--num-envs", "1", "--no-progress"]) == 0
+    redone = read_eval(out / RUNS[2] / "eval" / "bc.json")
+    assert redone["summary"] == json.loads(before[out / RUNS[2] / "eval" / "bc.json"])["summary"]
+
+
+def test_report_aggregates_seeds_next_to_the_paper(suite, tmp_path, capsys):
+    out, _ = suite
+    report = build_report(out)
+    assert [row.dataset for row in report.rows] == [DATASET_ID]
+    row = report.rows[0]
+    assert row.d4rl == "hopper-medium" and row.paper == PAPER_TABLE1["hopper-medium"]
+    for stat, runs, kind in ((row.actor, RUNS[:2], "actor"), (row.nonparametric, RUNS[:2], "nonparametric"),
+                             (row.bc, RUNS[2:], "bc")):
+        scores = [read_eval(out / run / "eval" / f"{kind}.json")["summary"]["scores"]["d4rl"]["mean"]
+                  for run in runs]
+        assert stat.n == 2 and stat.runs == runs
+        assert stat.mean == pytest.approx(statistics.fmean(scores))
+        assert stat.std == pytest.approx(statistics.stdev(scores))
+    assert row.data_score == pytest.approx(read_eval(out / RUNS[0] / "eval" / "dataset.json")["score"])
+
+    md, png = tmp_path / "report.md", tmp_path / "report.png"
+    assert main(["suite-report", str(out), "--out-md", str(md), "--out-png", str(png)]) == 0
+    printed = capsys.readouterr().out
+    assert printed == md.read_text()
+    line = next(line for line in printed.splitlines() if DATASET_ID in line)
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[1:4] == ["hopper-medium", "8+8 / 8", f"{row.data_score:.1f}"]
+    assert cells[4] == f"{row.bc.mean:.1f} ± {row.bc.std:.1f} (n=2)"
+    assert cells[7:] == ["29.0", "71.9", "62.5"]
+    assert "not D4RL's data" in printed and "hopper-yoeo-s2" in printed
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_names_map_to_d4rl_and_registry_ids():
+    assert d4rl_name("yoeo-gen/door/human-v0") == "door-human"
+    assert d4rl_name("yoeo-gen/kitchen/complete-v0") == "kitchen-complete"
+    assert d4rl_name("yoeo-gen/hopper/medium-replay-v0") == "hopper-medium-replay"
+    assert d4rl_name("yoeo-gen/door/expert-v0") == "door-expert" and "door-expert" not in PAPER_TABLE1
+    assert d4rl_name("synthetic/hopper-noisy-scripted-seed0-steps400") is None
+    assert published_name("yoeo-gen/hopper/medium-v0") == "hopper-medium-gen"
+
+
+def test_publish_round_trip(suite, data, tmp_path, monkeypatch):
+    out, _ = suite
+    registry = tmp_path / "registry"
+    assert main(["suite-publish", str(out), "--registry", str(registry), "--slim"]) == 0
+    obs = np.stack([ep.observations[0] for ep in data.episodes] + [data.episodes[0].observations[5]])
+
+    yoeo_id, bc_id = "yoeo/hopper-medium-tiny-gen", "yoeo/hopper-medium-tiny-gen-bc"
+    nonparametric = load_policy(yoeo_id, registry_dir=registry, dataset=data)
+    assert isinstance(nonparametric, NonParametricPolicy), "the non-parametric policy is YOEO's default"
+    source = out / RUNS[0] / "checkpoint"
+    np.testing.assert_array_equal(nonparametric.act(obs), NonParametricPolicy.from_pretrained(source, data).act(obs))
+    np.testing.assert_array_equal(load_policy(yoeo_id, kind="actor", registry_dir=registry).act(obs),
+                                  ActorPolicy.from_pretrained(source).act(obs))
+    np.testing.assert_array_equal(load_policy(bc_id, registry_dir=registry).act(obs),
+                                  BCPolicy.from_pretrained(out / RUNS[2] / "checkpoint").act(obs))
+
+    revision = registry / "yoeo" / "hopper-medium-tiny-gen" / "r1"
+    results = json.loads((revision / "eval_results.json").read_text())
+    assert results["policy"] == f"{RUNS[0]}/nonparametric"
+    assert [s["run"] for s in results["suite"]["seeds"]] == list(RUNS[:2])
+    card = (revision / "README.md").read_text()
+    assert "yoeo datasets generate yoeo-gen/hopper/medium-v0 --tiny" in card
+    assert "Default policy: the non-parametric policy" in card and f"`{RUNS[1]}`" in card
+
+    assert main(["suite-publish", str(out), "--registry", str(registry), "--slim"]) == 0
+    assert sorted(p.name for p in revision.parent.glob("r*")) == ["r1"], "unchanged: no new revision"
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "no-minari"))
+    with pytest.raises(DatasetError, match="yoeo datasets generate yoeo-gen/hopper/medium-v0 --tiny"):
+        load_policy(yoeo_id, registry_dir=registry)
+
+
+def test_bad_input_is_refused_clearly(suite, tmp_path, capsys):
+    out, _ = suite
+    with pytest.raises(SuiteEvalError, match=r"unknown suite run\(s\) 'nope'.*hopper-yoeo-s0"):
+        evaluate_suite(out, runs=["nope"], **EVAL)
+    with pytest.raises(SuiteEvalError, match="hopper-yoeo-s2.*no checkpoint"):
+        evaluate_suite(out, runs=["hopper-yoeo-s2"], **EVAL)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for command in (["suite-evaluate", str(empty)], ["suite-report", str(empty)],
+                    ["suite-publish", str(empty), "--registry", str(tmp_path / "r")]):
+        assert main(command) == 2
+        assert "suite.json is missing" in capsys.readouterr().err
+    assert main(["suite-evaluate", str(out), "--runs", "nope"]) == 2
+    assert "unknown suite run" in capsys.readouterr().err
