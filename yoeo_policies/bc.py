@@ -269,9 +269,7 @@ class BCRun(StagedRun):
         overwrite: bool = False,
     ) -> None:
         saved = self._open(Path(out_dir) if out_dir is not None else None, resume, overwrite)
-        if config is None:
-            config = BCConfig.from_dict(saved["config"]) if saved is not None else BCConfig()
-        config.validate()
+        config = self._resolve_config(config, saved, BCConfig)
         self.config, self.progress = config, progress
         self.device = device = resolve_device(device)
         capture = should_capture(config.capture, device)

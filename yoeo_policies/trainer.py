@@ -334,6 +334,14 @@ class StagedRun:
             return None
         return prepare_out_dir(out_path, self.algorithm, resume, overwrite)
 
+    @staticmethod
+    def _resolve_config(config: Any, saved: Mapping[str, Any] | None, config_type: Any) -> Any:
+        """``config``, else the resume point's (when resuming), else ``config_type()``; validated."""
+        if config is None:
+            config = config_type.from_dict(saved["config"]) if saved is not None else config_type()
+        config.validate()
+        return config
+
     def _check(self, saved: Mapping[str, Any], config_dict: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """Refuse another dataset or configuration, or steps below those done; then read (and checksum) the
         resume point's tensors."""
@@ -536,9 +544,7 @@ class YOEORun(StagedRun):
         overwrite: bool = False,
     ) -> None:
         saved = self._open(Path(out_dir) if out_dir is not None else None, resume, overwrite)
-        if config is None:
-            config = YOEOConfig.from_dict(saved["config"]) if saved is not None else YOEOConfig()
-        config.validate()
+        config = self._resolve_config(config, saved, YOEOConfig)
         self.config, self.dataset, self.progress = config, dataset, progress
         self.env_id = env_id or dataset.env_id
         self.observation_space, self.action_space = observation_space, action_space
