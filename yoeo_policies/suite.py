@@ -297,7 +297,7 @@ class _Member:
     def open(cls, spec: SuiteRunSpec, dataset: EpisodeDataset, config: YOEOConfig | BCConfig, out: Path,
              device: torch.device, spaces_for: SpacesFor | None, resume: bool, overwrite: bool) -> "_Member":
         member = cls(spec, out / spec.name, config)
-        state = _read_status(member.out_dir) if resume else None
+        state = finished_run_state(member.out_dir) if resume else None
         if state is not None:
             member.status, member.finished_state = STOP_COMPLETE, state
             return member
@@ -382,8 +382,10 @@ class _Member:
                               {k: float(v) for k, v in seconds.items()}, str(self.out_dir), resume_point)
 
 
-def _read_status(run_dir: Path) -> dict[str, Any] | None:
-    """The run's resume ``state.json`` when it says the run finished (and its checkpoint exists)."""
+def finished_run_state(run_dir: str | Path) -> dict[str, Any] | None:
+    """A run directory's resume ``state.json`` when it says the run finished and its checkpoint exists, else
+    ``None``."""
+    run_dir = Path(run_dir)
     state_file = resume_path(run_dir) / "state.json"
     if not state_file.is_file() or not (run_dir / "checkpoint").is_dir():
         return None
@@ -443,4 +445,4 @@ def _dataset_label(dataset: str) -> str:
 
 
 __all__ = ["SuitePlan", "SuitePlanError", "SuiteResult", "SuiteRunSpec", "SuiteRunStatus", "expand_runs",
-           "train_suite"]
+           "finished_run_state", "train_suite"]

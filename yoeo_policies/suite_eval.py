@@ -31,7 +31,7 @@ import numpy as np
 from ._io import atomic_write_json
 from .checkpoint import CheckpointError, read_config
 from .data.episodes import EpisodeDataset
-from .suite import PLAN_FILE, STATUS_FILE
+from .suite import PLAN_FILE, STATUS_FILE, finished_run_state
 
 EVAL_DIR = "eval"
 DATASET_FILE = "dataset.json"
@@ -86,7 +86,7 @@ class SuiteRun:
     def finished(self) -> bool:
         """The run wrote its final checkpoint."""
         return (self.checkpoint_dir / "config.json").is_file() and (
-            self.status == "complete" or _resume_state_finished(self.run_dir))
+            self.status == "complete" or finished_run_state(self.run_dir) is not None)
 
     @property
     def policy_kinds(self) -> tuple[str, ...]:
@@ -96,14 +96,6 @@ class SuiteRun:
     def eval_path(self, kind: str) -> Path:
         """``OUT/<name>/eval/<kind>.json``."""
         return self.eval_dir / f"{kind}.json"
-
-
-def _resume_state_finished(run_dir: Path) -> bool:
-    try:
-        state = json.loads((run_dir / "resume" / "state.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return isinstance(state, dict) and state.get("status") == "finished"
 
 
 def _read_json(path: Path, what: str) -> Any:
