@@ -9,7 +9,7 @@ import json
 import shlex
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 from .bc import BCConfig
 from .checkpoint import CheckpointError
@@ -105,15 +105,22 @@ def _resumed_config(args: argparse.Namespace) -> dict | None:
     return state["config"]
 
 
-def _bc_config_from_args(args: argparse.Namespace) -> BCConfig:
-    config = BCConfig(seed=0 if args.seed is None else args.seed)
+def _base_config(args: argparse.Namespace, config_type: Any, default: Any) -> Any:
+    """The configuration the options start from: the resumed run's, else ``--config``, else ``default``;
+    ``--seed`` applied."""
     saved = _resumed_config(args)
+    config = default
     if saved is not None:
-        config = BCConfig.from_dict(saved)
+        config = config_type.from_dict(saved)
     if args.config:
-        config = BCConfig.from_dict(json.loads(Path(args.config).read_text()))
+        config = config_type.from_dict(json.loads(Path(args.config).read_text()))
     if args.seed is not None:
         config.seed = args.seed
+    return config
+
+
+def _bc_config_from_args(args: argparse.Namespace) -> BCConfig:
+    config = _base_config(args, BCConfig, BCConfig(seed=0 if args.seed is None else args.seed))
     if args.steps is not None:
         config.steps = args.steps
     config.validate()
@@ -121,14 +128,8 @@ def _bc_config_from_args(args: argparse.Namespace) -> BCConfig:
 
 
 def _config_from_args(args: argparse.Namespace, dataset_id: str) -> YOEOConfig:
-    config = YOEOConfig.for_dataset(dataset_id, seed=0 if args.seed is None else args.seed)
-    saved = _resumed_config(args)
-    if saved is not None:
-        config = YOEOConfig.from_dict(saved)
-    if args.config:
-        config = YOEOConfig.from_dict(json.loads(Path(args.config).read_text()))
-    if args.seed is not None:
-        config.seed = args.seed
+    config = _base_config(args, YOEOConfig,
+                          YOEOConfig.for_dataset(dataset_id, seed=0 if args.seed is None else args.seed))
     if args.value_steps is not None:
         config.value.steps = args.value_steps
     if args.q_steps is not None:

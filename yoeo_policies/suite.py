@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 
 from ._io import atomic_write_json
 from .bc import BCConfig, BCRun
-from .config import YOEOConfig
+from .config import YOEOConfig, merge_overrides
 from .data.episodes import EpisodeDataset
 from .resume import resume_path
 from .trainer import DEFAULT_CHECKPOINT_INTERVAL_S, STOP_COMPLETE, CallLimits, YOEORun, check_limits, resolve_device
@@ -75,9 +75,9 @@ class SuiteRunSpec:
         try:
             if self.algorithm == "bc":
                 base = BCConfig(seed=self.seed).to_dict()
-                return BCConfig.from_dict(_merge(base, {**self.config, "seed": self.seed}))
+                return BCConfig.from_dict(merge_overrides(base, {**self.config, "seed": self.seed}))
             base = YOEOConfig.for_dataset(dataset_id, seed=self.seed).to_dict()
-            return YOEOConfig.from_dict(_merge(base, {**self.config, "seed": self.seed}))
+            return YOEOConfig.from_dict(merge_overrides(base, {**self.config, "seed": self.seed}))
         except (TypeError, ValueError) as exc:
             raise SuitePlanError(f"suite run {self.name!r}: invalid config: {exc}") from exc
 
@@ -394,16 +394,6 @@ def finished_run_state(run_dir: str | Path) -> dict[str, Any] | None:
     except (OSError, ValueError):
         return None
     return state if isinstance(state, dict) and state.get("status") == "finished" else None
-
-
-def _merge(base: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
-    merged = dict(base)
-    for key, value in overrides.items():
-        if isinstance(value, Mapping) and isinstance(merged.get(key), dict):
-            merged[key] = _merge(merged[key], value)
-        else:
-            merged[key] = value
-    return merged
 
 
 def _spec_from_dict(data: Any, index: int) -> SuiteRunSpec:

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Iterator, Mapping
 
 from .._io import atomic_write_json
+from ..config import merge_overrides
 
 __all__ = [
     "DATASETS_DIR_ENV",
@@ -254,7 +255,7 @@ class DatasetManifest:
             self,
             dataset_id=f"{DATASET_NAMESPACE}/{self.task}/{self.kind}-tiny-v{self.version}",
             target_transitions=self.tiny.transitions,
-            params=_merge(self.params, self.tiny.params),
+            params=merge_overrides(self.params, self.tiny.params),
             tiny=None,
             generated=None,
             path=None,
@@ -318,17 +319,6 @@ def regenerate_command(dataset_id: str) -> str | None:
     if match["size"]:
         return f"yoeo datasets generate {base} --size {int(match['size'])}"
     return f"yoeo datasets generate {base}"
-
-
-def _merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
-    """``base`` with ``override`` applied; nested objects are merged key by key."""
-    merged = dict(base)
-    for key, value in override.items():
-        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
-            merged[key] = _merge(merged[key], value)
-        else:
-            merged[key] = value
-    return merged
 
 
 def _checked_fields(cls: type, data: Any, where: str, skip: tuple[str, ...] = ()) -> dict[str, Any]:
