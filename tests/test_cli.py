@@ -7,8 +7,8 @@ import json
 from yoeo_policies.cli import main
 
 
-def test_quickstart_runs_end_to_end(tmp_path, capsys):
-    code = main(["quickstart", "--out", str(tmp_path), "--transitions", "300", "--steps", "6",
+def test_train_demo_runs_end_to_end(tmp_path, capsys):
+    code = main(["train-demo", "--out", str(tmp_path), "--transitions", "300", "--steps", "6",
                  "--episodes", "2", "--device", "cpu"])
     assert code == 0
     out = capsys.readouterr().out
@@ -16,6 +16,24 @@ def test_quickstart_runs_end_to_end(tmp_path, capsys):
     results = json.loads((tmp_path / "eval_results.json").read_text())
     assert "yoeo-actor" in json.dumps(results)
     assert (tmp_path / "checkpoint" / "model.safetensors").exists()
+
+
+def test_quickstart_evaluates_the_shipped_pretrained_policy_and_its_baseline(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("YOEO_REGISTRY_DIR", str(tmp_path / "empty-user-registry"))
+    code = main(["quickstart", "--out", str(tmp_path), "--episodes", "2"])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "yoeo-actor" in out and "bc" in out and "Hopper-v5" in out
+    assert "published: yoeo/hopper-medium-gen@r1 (nonparametric)" in out
+    assert "published: yoeo/hopper-medium-gen-bc@r1 (bc)" in out
+    results = json.loads((tmp_path / "eval_results.json").read_text())
+    assert [r["summary"]["episodes"] for r in results["results"]] == [2, 2]
+
+
+def test_quickstart_names_a_missing_policy(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("YOEO_REGISTRY_DIR", str(tmp_path / "empty-user-registry"))
+    assert main(["quickstart", "--policy", "yoeo/no-such-policy", "--episodes", "1", "--out", str(tmp_path)]) == 2
+    assert "yoeo/no-such-policy" in capsys.readouterr().err
 
 
 def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):

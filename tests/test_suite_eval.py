@@ -96,6 +96,24 @@ def test_every_policy_is_evaluated_once_in_one_batch_then_skipped(suite, data):
     assert redone["summary"] == json.loads(before[out / RUNS[2] / "eval" / "bc.json"])["summary"]
 
 
+def test_a_slim_copy_of_an_evaluated_checkpoint_keeps_its_evaluations(suite, tmp_path):
+    """Shipping slim checkpoints: evaluations made on the full checkpoint hold for the slim copy (the same networks
+    bit for bit), and for no other checkpoint."""
+    from yoeo_policies.checkpoint import slim_checkpoint
+    from yoeo_policies.suite_eval import _evaluated_files
+
+    out, _ = suite
+    payload = read_eval(out / RUNS[0] / "eval" / "actor.json")
+    slim = slim_checkpoint(out / RUNS[0] / "checkpoint", tmp_path / "slim")
+    slim_config = json.loads((slim / "config.json").read_text())
+    options = EvalOptions(2, 0, "gymnasium", 40)
+    assert slim_config["files"] != payload["suite_eval"]["checkpoint_files"]
+    assert not is_current(payload, options, slim_config["files"])
+    assert is_current(payload, options, _evaluated_files(slim_config))
+    other = json.loads((out / RUNS[1] / "checkpoint" / "config.json").read_text())
+    assert not is_current(payload, options, _evaluated_files(other))
+
+
 def test_report_aggregates_seeds_next_to_the_paper(suite, tmp_path, capsys):
     out, _ = suite
     report = build_report(out)
@@ -122,6 +140,23 @@ def test_report_aggregates_seeds_next_to_the_paper(suite, tmp_path, capsys):
     assert cells[7:] == ["29.0", "71.9", "62.5"]
     assert "not D4RL's data" in printed and "hopper-yoeo-s2" in printed
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_report_gives_the_steps_each_run_trained(suite, tmp_path):
+    """A run finished early by ``yoeo train --resume`` with fewer steps records them in train_config.json; the
+    report shows those, not the plan's."""
+    import shutil
+
+    out, _ = suite
+    copy = tmp_path / "suite"
+    shutil.copytree(out, copy)
+    for run in RUNS[:2]:
+        path = copy / run / "train_config.json"
+        recorded = json.loads(path.read_text())
+        recorded["yoeo"]["action_value"]["steps"] = 6
+        path.write_text(json.dumps(recorded))
+    assert build_report(copy).rows[0].steps == {"yoeo": [[8, 6]], "bc": [8]}
+    assert build_report(out).rows[0].steps == {"yoeo": [[8, 8]], "bc": [8]}
 
 
 def test_names_map_to_d4rl_and_registry_ids():

@@ -232,7 +232,43 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+#: The pretrained policy the README's main job evaluates (``yoeo quickstart``): YOEO and its BC baseline.
+QUICKSTART_POLICY = "yoeo/hopper-medium-gen"
+
+
+def _baseline_id(policy_id: str) -> str:
+    """``org/name[@rev]`` -> ``org/name-bc`` (the BC baseline published beside a YOEO policy, latest revision)."""
+    return policy_id.split("@", 1)[0] + "-bc"
+
+
 def cmd_quickstart(args: argparse.Namespace) -> int:
+    """Load a pretrained YOEO policy and its behaviour-cloning baseline from the shipped registry, evaluate them on
+    the same episodes and print the score table beside the scores the registry recorded."""
+    import evaluation
+
+    from .registry import Registry, default_registry_dir, load_policy, shipped_registry_dir
+
+    kinds = ["actor", "nonparametric"] if args.nonparametric else ["actor"]
+    policies: dict[str, Any] = {f"yoeo-{kind}": load_policy(args.policy, kind=kind) for kind in kinds}
+    policies["bc"] = load_policy(_baseline_id(args.policy), kind="bc")
+    task = next(iter(policies.values())).env_id
+    print(f"[1/2] loaded {args.policy} ({', '.join(kinds)}) and {_baseline_id(args.policy)} for {task}")
+    print(f"[2/2] evaluating each for {args.episodes} episodes ({args.backend} backend, seed {args.seed})")
+    out = Path(args.out)
+    results = evaluation.evaluate_many(policies, task, episodes=args.episodes, backend=args.backend, seed=args.seed,
+                                       output=out / "eval_results.json")
+    print(evaluation.table(results))
+    registries = (Registry(default_registry_dir()), Registry(shipped_registry_dir(), read_only=True))
+    for policy_id in (args.policy, _baseline_id(args.policy)):
+        entry = next((e for e in (r.find(policy_id) for r in registries) if e is not None), None)
+        if entry is not None and entry.score_mean is not None:
+            print(f"published: {entry.id} ({entry.policy_kind}) scored {entry.score_mean:.1f} +- "
+                  f"{entry.score_std or 0.0:.1f} over {entry.episodes} episodes")
+    print(f"results in {out / 'eval_results.json'}")
+    return 0
+
+
+def cmd_train_demo(args: argparse.Namespace) -> int:
     """Collect a small Hopper-v5 dataset, train a small YOEO on it, evaluate both policies, print the scores."""
     import evaluation
 
@@ -308,15 +344,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="results JSON path")
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("quickstart", help="end-to-end demo on a small self-made Hopper dataset (CPU, offline)")
+    p = sub.add_parser("quickstart", help="evaluate a pretrained YOEO policy and its BC baseline from the shipped "
+                                           "registry (the README's main job; CPU, offline)")
+    p.add_argument("--policy", default=QUICKSTART_POLICY, help=f"registry id (default {QUICKSTART_POLICY}); its "
+                   "baseline is the same id with -bc")
+    p.add_argument("--nonparametric", action="store_true",
+                   help="also the non-parametric policy (needs its training dataset; the error says how to make it)")
     p.add_argument("--out", default="runs/quickstart")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--backend", default="gymnasium", choices=["auto", "warp", "gymnasium"])
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_quickstart)
+
+    p = sub.add_parser("train-demo", help="end-to-end demo: make a small Hopper dataset, train a small YOEO, "
+                                           "evaluate it (CPU, offline)")
+    p.add_argument("--out", default="runs/train-demo")
     p.add_argument("--transitions", type=int, default=5000)
     p.add_argument("--steps", type=int, default=1000, help="gradient steps per stage")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--backend", default="gymnasium", choices=["auto", "warp", "gymnasium"])
     p.add_argument("--device", default="auto")
     p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(func=cmd_quickstart)
+    p.set_defaults(func=cmd_train_demo)
 
     for module in _COMMAND_MODULES:
         importlib.import_module(module).add_commands(sub)

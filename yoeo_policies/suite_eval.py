@@ -194,6 +194,13 @@ def _checkpoint_files(config: Mapping[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps(config.get("files") or {}))
 
 
+def _evaluated_files(config: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The checkpoint file sets whose evaluations hold for this checkpoint: its own files and, for a slim copy
+    (its networks bit for bit those of the full checkpoint it records), the full checkpoint's files."""
+    full = (config.get("full_checkpoint") or {}).get("files")
+    return [_checkpoint_files(config)] + ([json.loads(json.dumps(full))] if full else [])
+
+
 def read_eval(path: str | os.PathLike[str]) -> dict[str, Any] | None:
     """A policy's evaluation JSON, or ``None`` when it does not exist or is unreadable."""
     try:
@@ -203,12 +210,16 @@ def read_eval(path: str | os.PathLike[str]) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
-def is_current(payload: Mapping[str, Any] | None, options: EvalOptions, checkpoint_files: Mapping[str, Any]) -> bool:
-    """Whether an evaluation JSON was made with ``options`` on the checkpoint with these files."""
+def is_current(payload: Mapping[str, Any] | None, options: EvalOptions,
+               checkpoint_files: Mapping[str, Any] | Sequence[Mapping[str, Any]]) -> bool:
+    """Whether an evaluation JSON was made with ``options`` on the checkpoint with these files (or on any of
+    several file sets: a slim checkpoint and the full one it was cut from hold the same policies)."""
     if not payload:
         return False
     block = payload.get("suite_eval") or {}
-    return block.get("options") == options.to_dict() and block.get("checkpoint_files") == dict(checkpoint_files)
+    candidates = [checkpoint_files] if isinstance(checkpoint_files, Mapping) else list(checkpoint_files)
+    return block.get("options") == options.to_dict() and any(block.get("checkpoint_files") == dict(c)
+                                                              for c in candidates)
 
 
 # --------------------------------------------------------------------------------------------------- dataset score
@@ -429,7 +440,7 @@ def evaluate_suite(
     pending: dict[str, list[_Pending]] = defaultdict(list)
     for run in chosen:
         config = configs[run.name]
-        files = _checkpoint_files(config)
+        files = _evaluated_files(config)
         for kind in run.policy_kinds:
             existing = read_eval(run.eval_path(kind))
             if not force and is_current(existing, options, files):

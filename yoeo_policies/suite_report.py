@@ -151,7 +151,8 @@ class ReportRow:
         data_score_source: where it comes from.
         bc / actor / nonparametric: the seeds' scores of each policy kind.
         paper: the paper's numbers for ``d4rl``, or ``None`` when it does not report the dataset.
-        steps: training steps (``{"yoeo": [stage1, stage2], "bc": steps}``) as the plan records them.
+        steps: training steps (``{"yoeo": [stage1, stage2], "bc": steps}``) as each run's ``train_config.json``
+            records them (the plan's when it has none).
     """
 
     dataset: str
@@ -279,6 +280,17 @@ def _steps_cell(steps: Mapping[str, Any]) -> str:
     return f"{left} / {right}" if yoeo or bc else "-"
 
 
+def _trained_config(run: Any) -> Mapping[str, Any]:
+    """The configuration the run finished with: its ``train_config.json`` (a run resumed with fewer steps records
+    the steps it trained), else the plan's."""
+    try:
+        recorded = json.loads((Path(run.run_dir) / "train_config.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        recorded = {}
+    block = recorded.get(run.algorithm) if isinstance(recorded, dict) else None
+    return block if isinstance(block, dict) else run.config
+
+
 def _run_steps(run_config: Mapping[str, Any], algorithm: str) -> Any:
     if algorithm == "bc":
         return run_config.get("steps")
@@ -328,9 +340,10 @@ def build_report(out_dir: str | os.PathLike[str]) -> SuiteReport:
                 and "data_score" not in info[dataset]:
             info[dataset]["data_score"] = float(dataset_info["score"])
             info[dataset]["data_score_source"] = dataset_info.get("source")
-        if run.config:
+        trained = _trained_config(run)
+        if trained:
             steps.setdefault(dataset, {}).setdefault(run.algorithm, [])
-            value = _run_steps(run.config, run.algorithm)
+            value = _run_steps(trained, run.algorithm)
             if value not in steps[dataset][run.algorithm]:
                 steps[dataset][run.algorithm].append(value)
     rows = []
