@@ -119,8 +119,19 @@ def package_versions() -> dict[str, str]:
         try:
             versions[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
-            versions[dist] = "not installed"
+            versions[dist] = _source_version(dist) or "not installed"
     return versions
+
+
+def _source_version(dist: str) -> str | None:
+    """``yoeo-policies`` run from a source tree (on ``PYTHONPATH``, not pip-installed): its ``__version__``."""
+    if dist != "yoeo-policies":
+        return None
+    try:
+        from yoeo_policies import __version__
+    except ImportError:
+        return None
+    return f"{__version__} (source tree, not installed)"
 
 
 @dataclass

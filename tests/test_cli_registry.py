@@ -59,9 +59,12 @@ def test_publish_with_evaluation_then_list(tmp_path: Path, registry_dir: Path, c
     assert f"{entry.score_mean:.1f}" in rows["yoeo/hopper-tiny@r1"] and " 2 " in rows["yoeo/hopper-tiny@r1"]
     assert "(latest)" in rows["yoeo/hopper-tiny@bare"] and "(latest)" not in rows["yoeo/hopper-tiny@r1"]
 
-    assert main(["registry", "list", "--registry", str(registry_dir), "--latest", "--json"]) == 0
+    assert main(["registry", "list", "--registry", str(registry_dir), "--latest", "--json", "--no-shipped"]) == 0
     listed = json.loads(capsys.readouterr().out)
     assert [item["id"] for item in listed] == ["yoeo/hopper-tiny@bare"]
+    assert main(["registry", "list", "--registry", str(registry_dir), "--latest", "--json"]) == 0
+    with_shipped = [item["id"] for item in json.loads(capsys.readouterr().out)]
+    assert "yoeo/hopper-tiny@bare" in with_shipped and "yoeo/hopper-medium-gen@r1" in with_shipped
 
 
 def test_publish_attaches_a_results_file_and_reports_errors(tmp_path: Path, registry_dir: Path, capsys) -> None:

@@ -316,6 +316,10 @@ def package_versions() -> dict[str, str | None]:
             versions[name] = importlib_metadata.version(dist)
         except importlib_metadata.PackageNotFoundError:
             versions[name] = None
+    if versions["yoeo_policies"] is None:  # run from a source tree (PYTHONPATH), not pip-installed
+        from . import __version__
+
+        versions["yoeo_policies"] = f"{__version__} (source tree, not installed)"
     return versions
 
 
