@@ -25,6 +25,7 @@ def test_quickstart_evaluates_the_shipped_pretrained_policy_and_its_baseline(tmp
     out = capsys.readouterr().out
     assert "yoeo-actor" in out and "bc" in out and "Hopper-v5" in out
     assert "published: yoeo/hopper-medium-gen@r1 (nonparametric)" in out
+    assert "by policy: actor 15.0, nonparametric 20.1" in out
     assert "published: yoeo/hopper-medium-gen-bc@r1 (bc)" in out
     results = json.loads((tmp_path / "eval_results.json").read_text())
     assert [r["summary"]["episodes"] for r in results["results"]] == [2, 2]

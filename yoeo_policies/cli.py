@@ -241,6 +241,13 @@ def _baseline_id(policy_id: str) -> str:
     return policy_id.split("@", 1)[0] + "-bc"
 
 
+def _published_kinds(eval_results: dict | None) -> str:
+    """``"; by policy: actor 15.0, nonparametric 20.1"`` from a suite-published revision's per-kind summary."""
+    summary = ((eval_results or {}).get("suite") or {}).get("summary") or {}
+    kinds = [f"{kind} {stat['mean']:.1f}" for kind, stat in summary.items() if stat.get("mean") is not None]
+    return f"; by policy: {', '.join(kinds)}" if len(kinds) > 1 else ""
+
+
 def cmd_quickstart(args: argparse.Namespace) -> int:
     """Load a pretrained YOEO policy and its behaviour-cloning baseline from the shipped registry, evaluate them on
     the same episodes and print the score table beside the scores the registry recorded."""
@@ -262,8 +269,10 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
     for policy_id in (args.policy, _baseline_id(args.policy)):
         entry = next((e for e in (r.find(policy_id) for r in registries) if e is not None), None)
         if entry is not None and entry.score_mean is not None:
+            published = json.loads(Path(entry.eval_results).read_text()) if entry.eval_results else {}
             print(f"published: {entry.id} ({entry.policy_kind}) scored {entry.score_mean:.1f} +- "
-                  f"{entry.score_std or 0.0:.1f} over {entry.episodes} episodes")
+                  f"{entry.score_std or 0.0:.1f} over {entry.episodes} episodes ({published.get('backend')} "
+                  f"backend){_published_kinds(published)}")
     print(f"results in {out / 'eval_results.json'}")
     return 0
 
