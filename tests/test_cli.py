@@ -95,3 +95,29 @@ def test_dataset_spaces_use_the_env_kwargs_the_dataset_records():
     assert action_space.shape == (9,)
     bare, _ = dataset_spaces(EpisodeDataset([episode], env_id="FrankaKitchen-v1"))
     assert len(bare["achieved_goal"].spaces) == 7
+
+
+def test_dataset_spaces_follow_the_adapter_layout_when_no_env_kwargs_are_recorded():
+    """Our generated kitchen datasets record the four tasks only in their dict_flatten adapter: the spaces are
+    those of the env with exactly those tasks, so the checkpoint's observation_space matches its adapter."""
+    import gymnasium as gym
+    import numpy as np
+
+    from yoeo_policies.cli import dataset_spaces
+    from yoeo_policies.compat import patch_gymnasium_robotics_kitchen
+    from yoeo_policies.data.adapters import DictFlattenAdapter
+    from yoeo_policies.data.episodes import Episode, EpisodeDataset
+
+    patch_gymnasium_robotics_kitchen()
+    tasks = ["microwave", "kettle", "light switch", "slide cabinet"]
+    env = gym.make("FrankaKitchen-v1", tasks_to_complete=tasks)
+    adapter = DictFlattenAdapter.from_space(env.observation_space)
+    env.close()
+    episode = Episode(np.zeros((2, 3)), np.zeros((1, 9)), np.zeros(1), np.zeros(1, bool), np.ones(1, bool))
+    data = EpisodeDataset([episode], env_id="FrankaKitchen-v1", adapter=adapter.to_json())
+    observation_space, _ = dataset_spaces(data)
+    assert sorted(observation_space["achieved_goal"].spaces) == sorted(tasks)
+    assert DictFlattenAdapter.from_space(observation_space).to_json() == adapter.to_json()
+    flat = EpisodeDataset([Episode(np.zeros((2, 11)), np.zeros((1, 3)), np.zeros(1), np.zeros(1, bool),
+                                   np.ones(1, bool))], env_id="Hopper-v5")
+    assert dataset_spaces(flat)[0].shape == (11,)

@@ -47,8 +47,27 @@ def dataset_spaces(dataset, env_id: str | None = None):
     """The spaces a policy trained on ``dataset`` is for: ``env_id`` (default the dataset's) made with the
     ``env_kwargs`` the dataset records (e.g. FrankaKitchen-v1's four D4RL tasks, whose Dict observation differs
     from the bare env's)."""
+    env_id = env_id or dataset.env_id
     kwargs = dataset.metadata.get("env_kwargs") if isinstance(dataset.metadata, dict) else None
-    return _env_spaces(env_id or dataset.env_id, kwargs if isinstance(kwargs, dict) else None)
+    if not isinstance(kwargs, dict):
+        kwargs = _layout_env_kwargs(dataset, env_id)
+    return _env_spaces(env_id, kwargs)
+
+
+def _layout_env_kwargs(dataset, env_id: str | None) -> dict | None:
+    """The env kwargs under which the env's Dict observation has the layout of the dataset's ``dict_flatten``
+    adapter (FrankaKitchen-v1: the tasks under ``achieved_goal``), for datasets that record no ``env_kwargs``;
+    ``None`` for flat datasets and envs the evaluation package does not know."""
+    if not env_id or dataset.adapter is None:
+        return None
+    from evaluation.api import policy_task_kwargs
+    from evaluation.tasks import UnknownTaskError
+
+    try:
+        found = policy_task_kwargs(dataset, env_id)
+    except UnknownTaskError:
+        return None
+    return dict(found[0]) if found else None
 
 
 def _env_spaces(env_id: str | None, env_kwargs: dict | None = None):
