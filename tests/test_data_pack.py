@@ -424,3 +424,52 @@ def test_cli_pack_of_a_generated_dataset_checks_its_sha256(tmp_path, capsys, mon
         assert "sha256" in capsys.readouterr().err and not (tmp_path / "pack2").exists()
     finally:
         unregister_recipe("testing.pack")
+
+
+def test_cli_pack_assembles_a_generated_dataset_from_its_parts(tmp_path, capsys, monkeypatch):
+    """``--from``: medium-expert from medium and expert on a machine that has only those; the concatenation must
+    have the manifest's sha256 (right parts, right order), else nothing is written."""
+    from evaluation.reference import D4RL_REFERENCES
+    from yoeo_policies.generation import (BehaviourPolicy, DatasetManifest, assemble_generated, generate_dataset,
+                                          load_generated, load_manifest, register_recipe, save_manifest,
+                                          unregister_recipe)
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    register_recipe("testing.pack", "test_data_pack:pack_recipe", replace=True)
+    try:
+        manifests = tmp_path / "manifests"
+        path = manifests / "testing" / "hopper-packtest-v0.json"
+        save_manifest(DatasetManifest(
+            dataset_id=GENERATED, family="testing", env_id="Hopper-v5", recipe="testing.pack",
+            description="two episodes for the pack tests",
+            behaviour_policy=BehaviourPolicy(description="random numbers", source="tests/test_data_pack.py"),
+            seed=0, target_transitions=87, params={}, reference=D4RL_REFERENCES["Hopper-v5"].to_dict()), path)
+        generate_dataset(GENERATED, manifests=manifests, work_dir=tmp_path / "work", progress=False)
+        whole = load_generated(GENERATED, manifests=manifests)
+        first, second = (EpisodeDataset([ep], env_id="Hopper-v5", dataset_id=f"part{k}")
+                         for k, ep in enumerate(whole.episodes))
+        write_pack(first, tmp_path / "first")
+        write_pack(second, tmp_path / "second")
+
+        out = tmp_path / "assembled"
+        assert main(["datasets", "pack", GENERATED, "--from", f"pack:{tmp_path / 'first'}",
+                     f"pack:{tmp_path / 'second'}", "--out", str(out), "--manifests", str(manifests)]) == 0
+        sha = load_manifest(path).generated.sha256
+        assert f"sha256 {sha}" in capsys.readouterr().out
+        assembled = read_pack(out)
+        assert assembled.sha256() == sha and assembled.dataset_id == GENERATED
+        assert [p["dataset_id"] for p in assembled.metadata["assembled_from"]] == ["part0", "part1"]
+
+        swapped = tmp_path / "swapped"
+        assert main(["datasets", "pack", GENERATED, "--from", f"pack:{tmp_path / 'second'}",
+                     f"pack:{tmp_path / 'first'}", "--out", str(swapped), "--manifests", str(manifests)]) == 2
+        err = capsys.readouterr().err
+        assert "these are not the parts it is made of" in err and sha in err and not swapped.exists()
+        with pytest.raises(ValueError, match="is Hopper-v5 data"):
+            assemble_generated(GENERATED, [EpisodeDataset(first.episodes, env_id="Walker2d-v5")],
+                               manifests=manifests)
+        with pytest.raises(ValueError, match="give the datasets"):
+            assemble_generated(GENERATED, [], manifests=manifests)
+    finally:
+        unregister_recipe("testing.pack")
+

@@ -125,7 +125,13 @@ def cmd_pack(args: argparse.Namespace) -> int:
     if out.exists() and not args.overwrite:  # before loading: a large dataset takes a while
         print(f"yoeo datasets pack: error: {out} already exists; pass --overwrite to replace it", file=sys.stderr)
         return 2
-    dataset = _load_for_pack(args.id, args.manifests)
+    if args.parts:
+        from .generation import assemble_generated
+
+        dataset = assemble_generated(args.id, [_load_for_pack(spec, args.manifests) for spec in args.parts],
+                                     manifests=args.manifests)
+    else:
+        dataset = _load_for_pack(args.id, args.manifests)
     try:
         summary = write_pack(dataset, args.out, part_mib, overwrite=args.overwrite)
         carried = spread_pack(summary.directory, args.carry_dirs, carry_mib, remote_dir=args.remote_dir) \
@@ -188,6 +194,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("id", help="generated dataset id (checked against its sha256), Minari id, D4RL HDF5 path, "
                               "synthetic:hopper[:STEPS] or another pack")
     p.add_argument("--out", required=True, help="pack directory to write")
+    p.add_argument("--from", dest="parts", nargs="+", default=None, metavar="SPEC",
+                   help="build the generated dataset ID from these datasets (packs, ids), concatenated in order and "
+                        "checked against ID's recorded sha256: medium-expert from its medium and expert")
     p.add_argument("--part-mib", type=int, default=None,
                    help=f"largest part file in MiB (default {DEFAULT_PART_MIB}, at most --carry-mib)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing pack at --out")

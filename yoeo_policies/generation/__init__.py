@@ -39,6 +39,7 @@ from .recipes import (
 from .runner import (
     ChecksumMismatchError,
     GenerationResult,
+    assemble_generated,
     dataset_rows,
     dataset_statistics,
     generate_dataset,
@@ -58,6 +59,7 @@ __all__ = [
     "Recipe",
     "RecipeNotAvailableError",
     "TinyVariant",
+    "assemble_generated",
     "UnknownDatasetError",
     "UnknownRecipeError",
     "dataset_rows",

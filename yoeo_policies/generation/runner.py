@@ -32,6 +32,7 @@ __all__ = [
     "dataset_rows",
     "dataset_statistics",
     "generate_dataset",
+    "assemble_generated",
     "load_generated",
     "local_minari_path",
     "machine_info",
@@ -434,3 +435,49 @@ def dataset_rows(manifests: str | os.PathLike[str] | None = None) -> list[dict[s
             "note": manifest.unavailable_reason if not manifest.available else "",
         })
     return rows
+
+
+def assemble_generated(
+    dataset_id: str,
+    parts: "list[EpisodeDataset] | tuple[EpisodeDataset, ...]",
+    *,
+    manifests: str | os.PathLike[str] | None = None,
+) -> EpisodeDataset:
+    """A generated dataset rebuilt from datasets whose episodes it consists of, in order, checked against the
+    sha256 its manifest records: ``medium-expert`` from its ``medium`` and ``expert`` (the recipe concatenates
+    them), so that a machine that has those two need not be sent the 2M-transition dataset as well.
+
+    Raises:
+        ManifestError / UnknownDatasetError: no manifest for ``dataset_id``.
+        ChecksumMismatchError: the manifest records no generation, or the concatenation is not the dataset
+            (wrong parts, wrong order, other data); nothing is returned.
+        ValueError: no parts, or parts of another env or observation adapter.
+    """
+    if not parts:
+        raise ValueError(f"{dataset_id}: give the datasets it is made of, in order")
+    manifest = find_manifest(dataset_id, manifests)
+    record = manifest.generated
+    if record is None or record.minari_id != dataset_id:
+        raise ChecksumMismatchError(f"{dataset_id}: its manifest {manifest.path} records no generation of this id, "
+                                    "so an assembly could not be checked")
+    for part in parts:
+        if part.env_id != manifest.env_id:
+            raise ValueError(f"{dataset_id} is {manifest.env_id} data; part {part.dataset_id!r} is {part.env_id}")
+        if part.adapter != parts[0].adapter:
+            raise ValueError(f"{dataset_id}: parts {parts[0].dataset_id!r} and {part.dataset_id!r} have different "
+                             "observation adapters")
+    episodes = [episode for part in parts for episode in part.episodes]
+    assembled = EpisodeDataset(
+        episodes, env_id=manifest.env_id, dataset_id=dataset_id, adapter=parts[0].adapter,
+        ref_min_score=parts[0].ref_min_score, ref_max_score=parts[0].ref_max_score,
+        metadata={"manifest": manifest.to_dict(), "generation": record.to_dict(),
+                  "assembled_from": [{"dataset_id": part.dataset_id, "sha256": part.sha256(),
+                                      "transitions": part.num_transitions} for part in parts]})
+    actual = assembled.sha256()
+    if actual != record.sha256:
+        names = " + ".join(repr(part.dataset_id) for part in parts)
+        raise ChecksumMismatchError(
+            f"{dataset_id}: {names} concatenated in this order have sha256 {actual} ({assembled.num_transitions} "
+            f"transitions), but the manifest records {record.sha256} ({record.transitions} transitions); "
+            "these are not the parts it is made of")
+    return assembled
