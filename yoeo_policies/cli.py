@@ -272,7 +272,7 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
     the same episodes and print the score table beside the scores the registry recorded."""
     import evaluation
 
-    from .registry import Registry, default_registry_dir, load_policy, shipped_registry_dir
+    from .registry import load_policy, locate_policy
 
     kinds = ["actor", "nonparametric"] if args.nonparametric else ["actor"]
     policies: dict[str, Any] = {f"yoeo-{kind}": load_policy(args.policy, kind=kind) for kind in kinds}
@@ -284,9 +284,8 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
     results = evaluation.evaluate_many(policies, task, episodes=args.episodes, backend=args.backend, seed=args.seed,
                                        output=out / "eval_results.json")
     print(evaluation.table(results))
-    registries = (Registry(default_registry_dir()), Registry(shipped_registry_dir(), read_only=True))
     for policy_id in (args.policy, _baseline_id(args.policy)):
-        entry = next((e for e in (r.find(policy_id) for r in registries) if e is not None), None)
+        entry = locate_policy(policy_id).entry  # the place load_policy took it from
         if entry is not None and entry.score_mean is not None:
             published = json.loads(Path(entry.eval_results).read_text()) if entry.eval_results else {}
             print(f"published: {entry.id} ({entry.policy_kind}) scored {entry.score_mean:.1f} +- "
