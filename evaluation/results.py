@@ -115,23 +115,15 @@ def package_versions() -> dict[str, str]:
     """Versions of the packages that decide the numbers."""
     versions = {"python": platform.python_version()}
     for dist in ("numpy", "torch", "gymnasium", "gymnasium-robotics", "mujoco", "mujoco-warp",
-                 "warp-lang", "yoeo-policies"):  # fmt: skip
+                 "warp-lang"):  # fmt: skip
         try:
             versions[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
-            versions[dist] = _source_version(dist) or "not installed"
+            versions[dist] = "not installed"
+    from yoeo_policies._version import package_version
+
+    versions["yoeo-policies"] = package_version()
     return versions
-
-
-def _source_version(dist: str) -> str | None:
-    """``yoeo-policies`` run from a source tree (on ``PYTHONPATH``, not pip-installed): its ``__version__``."""
-    if dist != "yoeo-policies":
-        return None
-    try:
-        from yoeo_policies import __version__
-    except ImportError:
-        return None
-    return f"{__version__} (source tree, not installed)"
 
 
 @dataclass

@@ -44,6 +44,7 @@ from safetensors.torch import load as safetensors_load
 from safetensors.torch import save as safetensors_save
 
 from ._io import atomic_write_json, replace_directory, sha256_file
+from ._version import package_version
 from .algorithm import YOEOLearner
 from .config import YOEOConfig
 from .spaces import space_from_json, space_to_json
@@ -310,16 +311,12 @@ class CheckpointMetadata:
 def package_versions() -> dict[str, str | None]:
     """Versions of the packages a checkpoint depends on."""
     versions: dict[str, str | None] = {"python": platform.python_version()}
-    for name, dist in (("torch", "torch"), ("numpy", "numpy"), ("gymnasium", "gymnasium"),
-                       ("safetensors", "safetensors"), ("yoeo_policies", "yoeo-policies")):
+    for name in ("torch", "numpy", "gymnasium", "safetensors"):
         try:
-            versions[name] = importlib_metadata.version(dist)
+            versions[name] = importlib_metadata.version(name)
         except importlib_metadata.PackageNotFoundError:
             versions[name] = None
-    if versions["yoeo_policies"] is None:  # run from a source tree (PYTHONPATH), not pip-installed
-        from . import __version__
-
-        versions["yoeo_policies"] = f"{__version__} (source tree, not installed)"
+    versions["yoeo_policies"] = package_version()
     return versions
 
 

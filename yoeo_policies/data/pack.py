@@ -37,6 +37,7 @@ import numpy as np
 import safetensors.numpy
 
 from .._io import replace_directory
+from .._version import package_version
 from .episodes import Episode, EpisodeDataset
 
 __all__ = [
@@ -242,15 +243,6 @@ def _dataset_fields(dataset: EpisodeDataset) -> dict[str, Any]:
     return fields
 
 
-def _package_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("yoeo-policies")
-    except Exception:  # not installed (source checkout on a bare machine)
-        return "unknown"
-
-
 def write_pack(
     dataset: EpisodeDataset,
     out_dir: str | os.PathLike[str],
@@ -313,7 +305,7 @@ def write_pack(
         manifest = {
             "format": PACK_FORMAT,
             "version": PACK_VERSION,
-            "created_by": f"yoeo-policies {_package_version()}",
+            "created_by": f"yoeo-policies {package_version()}",
             "sha256": source_sha256,
             "episodes": len(dataset),
             "transitions": dataset.num_transitions,
