@@ -4,7 +4,9 @@
     python bench/bench_evaluation.py --tasks hopper --episodes 8 --max-steps 50 --packed 1 4
 
 Warp rows report initialisation (model upload, kernel compile or cache load, graph capture) apart
-from the run; the first Warp row of a process also pays the kernel load for that model. Gymnasium
+from the run, the wall time per step of the batch (the batch runs until its longest episode ends) and, measured
+in the same process, MuJoCo Warp physics alone at the same number of worlds; "overhead" is what the evaluation
+(policy, observations, rewards, freezing, bookkeeping) adds to the physics; the first Warp row of a process also pays the kernel load for that model. Gymnasium
 rows use ``AsyncVectorEnv`` with one worker per CPU core (``--num-envs``). ``--policies linear`` (default) uses
 fixed random linear torch policies (``tanh(obs @ W)``), whose Hopper and Walker2d episodes end after a few steps;
 ``--policies sac`` uses the SAC behaviour actors shipped with the package for the locomotion tasks (the medium and
@@ -83,18 +85,31 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--num-envs", type=int, default=None, help="gymnasium sub-envs (default: CPU cores)")
     parser.add_argument("--policies", default="linear", choices=["linear", "sac"],
                         help="random linear policies, or the shipped SAC behaviour actors (locomotion only)")
+    parser.add_argument("--step-graph", nargs="+", default=["auto"], choices=["auto", "off"],
+                        help="warp rows with the env step captured as one CUDA graph (auto) and/or eager (off)")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
     args = parser.parse_args(argv)
 
-    rows = []
+    rows: list[dict] = []
+    physics: dict[str, dict[int, float]] = {}
     for name in args.tasks:
         task = get_task(name)
         if "warp" in args.backends:
-            for k in args.packed:
-                policies = make_policies(args.policies, task, k)
-                results = evaluate_many(policies, task, episodes=args.episodes, backend="warp",
-                                        device=args.device, max_episode_steps=args.max_steps, progress=False)
-                rows.append(_row(task.env_id, f"warp ({results[0].device})", k, results))
+            for mode in args.step_graph:
+                for k in args.packed:
+                    policies = make_policies(args.policies, task, k)
+                    results = evaluate_many(policies, task, episodes=args.episodes, backend="warp",
+                                            device=args.device, max_episode_steps=args.max_steps, progress=False,
+                                            step_graph=None if mode == "auto" else False)
+                    captured = results[0].config.get("step_graph")
+                    label = f"warp ({results[0].device}{', step graph' if captured else ''})"
+                    row = _row(task.env_id, label, k, results)
+                    worlds = k * args.episodes
+                    if worlds not in physics.setdefault(task.env_id, {}):
+                        physics[task.env_id][worlds] = physics_ms(task, worlds, args.device)
+                    row["physics_ms"] = physics[task.env_id][worlds]
+                    row["overhead_pct"] = 100.0 * (row["ms_per_batch_step"] / row["physics_ms"] - 1.0)
+                    rows.append(row)
         if "gymnasium" in args.backends:
             policies = make_policies(args.policies, task, 1)
             results = evaluate_many(policies, task, episodes=args.episodes, backend="gymnasium",
@@ -107,10 +122,32 @@ def main(argv: list[str] | None = None) -> None:
         args.json.write_text(json.dumps({"rows": rows, "cpu_count": os.cpu_count()}, indent=2) + "\n")
 
 
+def physics_ms(task, worlds: int, device: str | None, steps: int = 200) -> float:
+    """MuJoCo Warp physics alone (the env step's substeps, graph-replayed) in ms per env step at ``worlds``."""
+    import time
+
+    from evaluation.warp_env import WarpBatchEnv
+
+    env = WarpBatchEnv(task, worlds, device=device, step_graph=False)
+    env.reset(seeds=0)
+    with env._scope():
+        for _ in range(5):
+            env._physics()
+        env.synchronize()
+        start = time.perf_counter()
+        for _ in range(steps):
+            env._physics()
+        env.synchronize()
+    return (time.perf_counter() - start) / steps * 1e3
+
+
 def _row(task: str, backend: str, k: int, results: list) -> dict:
     timing = results[0].timing
     steps = sum(r.length for res in results for r in res.records)
+    batch_steps = max(r.length for res in results for r in res.records)
     return {
+        "batch_steps": batch_steps,
+        "ms_per_batch_step": timing["run_s"] * 1e3 / batch_steps,
         "task": task,
         "backend": backend,
         "policies": k,
@@ -124,10 +161,13 @@ def _row(task: str, backend: str, k: int, results: list) -> dict:
 
 
 def _table(rows: list[dict]) -> str:
-    header = ["task", "backend", "K", "episodes", "env steps", "init s", "run s", "run s / policy", "steps/s"]
+    header = ["task", "backend", "K", "episodes", "env steps", "init s", "run s", "run s / policy", "steps/s",
+              "ms / batch step", "physics ms", "overhead"]
     body = [[r["task"], r["backend"], str(r["policies"]), str(r["episodes"]), str(r["env_steps"]),
              f"{r['init_s']:.2f}", f"{r['run_s']:.2f}", f"{r['run_s'] / r['policies']:.2f}",
-             f"{r['steps_per_s']:.0f}"] for r in rows]  # fmt: skip
+             f"{r['steps_per_s']:.0f}", f"{r['ms_per_batch_step']:.2f}",
+             f"{r['physics_ms']:.2f}" if "physics_ms" in r else "-",
+             f"{r['overhead_pct']:.0f}%" if "overhead_pct" in r else "-"] for r in rows]  # fmt: skip
     widths = [max(len(x) for x in col) for col in zip(header, *body)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)), "  ".join("-" * w for w in widths)]
     lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in body]

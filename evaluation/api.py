@@ -130,6 +130,7 @@ def evaluate_many(
     num_envs: int | None = None,
     vectorization: str = "async",
     graph: bool | None = None,
+    step_graph: bool | None = None,
     warp_sizes: WarpSizes | None = None,
     on_progress: Callable[[list[int]], None] | None = None,
 ) -> list[EvaluationResult]:
@@ -161,6 +162,9 @@ def evaluate_many(
         num_envs: gymnasium backend: sub-envs (default: one per CPU core, at most ``episodes``).
         vectorization: gymnasium backend: ``"async"`` (worker processes) or ``"sync"``.
         graph: warp backend: capture the physics substeps as a graph (default: where supported).
+        step_graph: warp backend on CUDA: capture the whole env step (physics, rewards, observations,
+            freezing) as one torch CUDA graph (default: on CUDA; falls back to eager launches, with the
+            reason in the result's config, where a task's step cannot be captured).
         warp_sizes: warp backend: contact/constraint buffer sizes (default: the task's).
         on_progress: called after every env step with the number of finished episodes of each
             policy (a list, in order); an exception it raises stops the evaluation and propagates
@@ -204,7 +208,7 @@ def evaluate_many(
             probe(adapter, task, episodes, torch_device)
         records, timing, config = run_warp(
             task, adapters, episodes, seed, device=device, max_episode_steps=max_episode_steps,
-            graph=graph, sizes=warp_sizes, references=horizon_refs, progress=progress,
+            graph=graph, step_graph=step_graph, sizes=warp_sizes, references=horizon_refs, progress=progress,
             on_progress=on_progress,
         )
         where = device

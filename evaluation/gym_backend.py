@@ -10,6 +10,7 @@ from typing import Any, Callable, Mapping, Sequence
 import gymnasium as gym
 import mujoco
 import numpy as np
+import torch
 from gymnasium.vector import AutoresetMode
 from tqdm.auto import tqdm
 
@@ -101,6 +102,10 @@ def run_gymnasium(
     vec = make_vector_env(task, num_envs, mode=mode, max_episode_steps=max_episode_steps)
     init_s = time.perf_counter() - start
     horizons = [ref for ref in references if ref.episode_steps]
+    # The policy answers a batch of num_envs observations while every core steps a worker: torch's
+    # intra-op threads would only contend with the workers (4.3-4.7x slower on a 16-core host).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     try:
         start = time.perf_counter()
         records = [
@@ -110,6 +115,7 @@ def run_gymnasium(
         ]
         run_s = time.perf_counter() - start
     finally:
+        torch.set_num_threads(threads)
         vec.close()
     timing = {"init_s": init_s, "run_s": run_s, "total_s": init_s + run_s}
     config = {"num_envs": num_envs, "vectorization": mode}

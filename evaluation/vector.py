@@ -94,5 +94,6 @@ class WarpVectorEnv(gym.vector.VectorEnv):
         if bool(resetting.any()):
             self.env.reset(mask=resetting)
         self._needs_reset = out.terminated | truncated
-        info = {"success": out.success, "nonfinite": out.nonfinite, "overflow": out.overflow}
-        return self.env.obs.clone(), out.reward, out.terminated, truncated, info
+        # The env's step outputs are buffers its next step overwrites (a captured step), so hand out copies.
+        info = {"success": out.success.clone(), "nonfinite": out.nonfinite.clone(), "overflow": out.overflow.clone()}
+        return self.env.obs.clone(), out.reward.clone(), out.terminated.clone(), truncated, info

@@ -39,15 +39,17 @@ class WarpRollout:
         graph: bool | None = None,
         sizes: WarpSizes | None = None,
         references: Sequence[ReferenceScore] = (),
+        step_graph: bool | None = None,
     ) -> None:
         self.task = task
         self.policies = list(policies)
         self.episodes = int(episodes)
         self.references = [ref for ref in references if ref.episode_steps]
         self.env = WarpBatchEnv(task, len(self.policies) * self.episodes, device=device, graph=graph,
-                                sizes=sizes, max_episode_steps=max_episode_steps,
+                                sizes=sizes, max_episode_steps=max_episode_steps, step_graph=step_graph,
                                 dict_observations=any(p.reads_dict for p in self.policies))
         self.seed = 0
+        self._first_obs: torch.Tensor | None = None
 
     @property
     def init_seconds(self) -> float:
@@ -67,7 +69,7 @@ class WarpRollout:
         """Reset every world; episode ``i`` of each policy starts from ``reset(seed=seed + i)``."""
         self.seed = int(seed)
         samples = [self.task.reset_model(np.random.default_rng(self.seed + i)) for i in range(self.episodes)]
-        self.env.reset(samples=samples * len(self.policies))
+        self._first_obs = self.env.reset(samples=samples * len(self.policies))
 
     def run(
         self, progress: bool = True, on_progress: Callable[[list[int]], None] | None = None
@@ -88,7 +90,9 @@ class WarpRollout:
         nonfinite = torch.zeros(w, dtype=torch.bool, device=dev)
         overflow = torch.zeros(w, dtype=torch.int32, device=dev)
         actions = torch.zeros(w, task.act_dim, dtype=torch.float32, device=dev)
-        obs, obs_dict = env.obs, env.obs_dict
+        if self._first_obs is None:
+            raise RuntimeError("call reset(seed) before run()")
+        obs, obs_dict = self._first_obs, env.obs_dict
 
         bar = tqdm(total=env.max_episode_steps, unit="step", desc=task.env_id, disable=not progress,
                    dynamic_ncols=True, leave=False)
@@ -132,6 +136,9 @@ class WarpRollout:
             overflow |= out.overflow
             done |= out.terminated | out.truncated | out.nonfinite
             obs, obs_dict = out.obs, out.obs_dict
+            if env.uses_step_graph:  # the captured step's outputs are overwritten by the next step
+                obs = obs.clone()
+                obs_dict = None if obs_dict is None else map_observation(obs_dict, torch.clone)
             step += 1
             bar.set_postfix_str(f"episodes done {w - n_active}/{w}", refresh=False)
             bar.update(1)
@@ -178,17 +185,19 @@ def run_warp(
     sizes: WarpSizes | None = None,
     references: Sequence[ReferenceScore] = (),
     progress: bool = True,
+    step_graph: bool | None = None,
     on_progress: Callable[[list[int]], None] | None = None,
 ) -> tuple[list[list[EpisodeRecord]], dict[str, float], dict[str, object]]:
     """Evaluate the policies on one Warp batch: (records per policy, timing, config)."""
     rollout = WarpRollout(task, policies, episodes, device=device, max_episode_steps=max_episode_steps,
-                          graph=graph, sizes=sizes, references=references)
+                          graph=graph, sizes=sizes, references=references, step_graph=step_graph)
     start = time.perf_counter()
     rollout.reset(seed)
     records = rollout.run(progress=progress, on_progress=on_progress)
     run_s = time.perf_counter() - start
     timing = {"init_s": rollout.init_seconds, "run_s": run_s, "total_s": rollout.init_seconds + run_s}
     env = rollout.env
-    config = {"worlds": env.nworld, "graph": env.uses_graph, "frame_skip": env.frame_skip,
+    config = {"worlds": env.nworld, "graph": env.uses_graph, "step_graph": env.uses_step_graph,
+              "step_graph_error": env.step_graph_error, "frame_skip": env.frame_skip,
               "nconmax": env.sizes.nconmax, "njmax": env.sizes.njmax}
     return records, timing, config

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import time
 from dataclasses import dataclass
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -100,6 +100,12 @@ class WarpBatchEnv:
         max_episode_steps: truncation limit; defaults to the task's (Gymnasium's ``TimeLimit``).
         dict_observations: also keep the env's ``Dict`` observation of every world (:attr:`obs_dict`,
             ``StepOutput.obs_dict``; tasks with a ``Dict`` observation space only, e.g. kitchen).
+        step_graph: on CUDA, capture the whole env step (action mapping, physics substeps, reward,
+            termination, observation, freezing) in one torch CUDA graph from the second step on, so
+            that a step costs one graph launch instead of about a hundred small kernel launches
+            (``None``: on CUDA with a physics graph). A step that cannot be captured falls back to
+            eager launches; :attr:`step_graph_error` says why. With a step graph the tensors of a
+            :class:`StepOutput` are buffers that the next step overwrites: copy what you keep.
     """
 
     def __init__(
@@ -112,6 +118,7 @@ class WarpBatchEnv:
         sizes: WarpSizes | None = None,
         max_episode_steps: int | None = None,
         dict_observations: bool = False,
+        step_graph: bool | None = None,
     ) -> None:
         if nworld < 1:
             raise ValueError(f"nworld must be >= 1, got {nworld}")
@@ -166,6 +173,16 @@ class WarpBatchEnv:
         self.dict_observations = bool(dict_observations)
         self.obs_dict: dict[str, Any] | None = None
         """The env's ``Dict`` observation of every world (with ``dict_observations``; set by ``reset``)."""
+        self._all_active = torch.ones(self.nworld, dtype=torch.bool, device=self.device)
+        if step_graph and (not self.wp_device.is_cuda or self._graph is None):
+            raise ValueError("step_graph=True needs a CUDA device and a captured physics graph")
+        self._want_step_graph = self.wp_device.is_cuda and self._graph is not None and step_graph is not False
+        self._step_graph: torch.cuda.CUDAGraph | None = None
+        self._step_inputs: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._step_output: StepOutput | None = None
+        self._eager_steps = 0
+        self.step_graph_error: str | None = None
+        """Why the env step could not be captured (``None``: captured, or not tried)."""
         self.init_seconds = time.perf_counter() - t_start
 
     # ---- device scope --------------------------------------------------------------------------
@@ -203,6 +220,11 @@ class WarpBatchEnv:
     def uses_graph(self) -> bool:
         """Whether the physics substeps replay a captured graph."""
         return self._graph is not None
+
+    @property
+    def uses_step_graph(self) -> bool:
+        """Whether whole env steps replay a captured torch CUDA graph (known after the second step)."""
+        return self._step_graph is not None
 
     def _substeps(self) -> None:
         import mujoco_warp as mjw
@@ -276,17 +298,21 @@ class WarpBatchEnv:
                 self._extras[name][index] = values
             fresh = self.task.initial_state(self.sim, self._extras)
             reset = self._reset_mask
-            self.state = fresh if not self.state else _where_state(reset, fresh, self.state)
+            if self.state:
+                _update_state(self.state, reset, fresh)
+            else:  # copies: later steps update the state in place, never a tensor the task handed out
+                self.state = {key: value.clone() for key, value in fresh.items()}
             self.t[index] = 0
             obs = self.task.observation(self.sim, self.state, self.t).to(torch.float32)
-            self.obs = torch.where(reset[:, None], obs, self.obs)
-            self._update_obs_dict()
-        return self.obs
+            self.obs.copy_(torch.where(reset[:, None], obs, self.obs))
+            observed = self.obs.clone()
+            self._update_obs_dict(observed)
+        return observed
 
-    def _update_obs_dict(self) -> None:
-        """Rebuild :attr:`obs_dict` around :attr:`obs` from the current (restored) simulator state."""
+    def _update_obs_dict(self, obs: torch.Tensor) -> None:
+        """Rebuild :attr:`obs_dict` around the flat ``obs`` from the current (restored) simulator state."""
         if self.dict_observations:
-            self.obs_dict = self.task.observation_dict(self.sim, self.state, self.t, self.obs)
+            self.obs_dict = self.task.observation_dict(self.sim, self.state, self.t, obs)
 
     def _mask_to_worlds(self, mask: torch.Tensor | np.ndarray | None) -> list[int]:
         if mask is None:
@@ -317,45 +343,81 @@ class WarpBatchEnv:
     def step(self, action: torch.Tensor, active: torch.Tensor | None = None) -> StepOutput:
         """Advance the active worlds by one env step with ``action`` (``(nworld, act_dim)``,
         on this env's device); inactive worlds are left exactly as they are."""
-        task, sim = self.task, self.sim
         with self._scope():
-            if active is None:
-                active = torch.ones(self.nworld, dtype=torch.bool, device=self.device)
             action = action.to(device=self.device, dtype=torch.float32)
-            saved = {name: view.clone() for name, view in self._state_views.items()}
-            sim.ctrl.copy_(task.action_to_ctrl(action, sim, self.state, self.t))
-            before = task.before_step(sim, self.state)
-            self._overflow.zero_()
-            self._physics()
+            active = self._all_active if active is None else active.to(device=self.device, dtype=torch.bool)
+            if self._want_step_graph and self._step_graph is None and self._eager_steps >= 1:
+                self._capture_step(action, active)
+            if self._step_graph is not None:
+                assert self._step_inputs is not None and self._step_output is not None
+                self._step_inputs[0].copy_(action)
+                self._step_inputs[1].copy_(active)
+                self._step_graph.replay()
+                self.obs_dict = self._step_output.obs_dict
+                return self._step_output
+            self._eager_steps += 1
+            return self._step_body(action, active, self._physics)
 
-            t_next = self.t + active.to(torch.int64)
-            tr = task.transition(sim, action, before, self.state, t_next)
-            obs = task.observation(sim, tr.state, t_next).to(torch.float32)
-            reward = tr.reward.to(torch.float32)
-            nonfinite = (
-                ~torch.isfinite(sim.qpos).all(dim=1)
-                | ~torch.isfinite(sim.qvel).all(dim=1)
-                | ~torch.isfinite(obs).all(dim=1)
-                | ~torch.isfinite(reward)
-            ) & active
-            restore = ~active | nonfinite
-            for name, view in self._state_views.items():
-                view.copy_(_where(restore, saved[name], view))
-            self.state = _where_state(active, tr.state, self.state)
-            self.obs = torch.where((active & ~nonfinite)[:, None], obs, self.obs)
-            self.t = t_next
-            # Frozen and non-finite worlds were restored above, so their Dict entries stay as they were.
-            self._update_obs_dict()
-            return StepOutput(
-                obs=self.obs,
-                reward=torch.where(active, reward, torch.zeros_like(reward)),
-                terminated=tr.terminated & active,
-                truncated=(t_next >= self.max_episode_steps) & active,
-                success=tr.success & active,
-                nonfinite=nonfinite,
-                overflow=torch.where(active, self._overflow, torch.zeros_like(self._overflow)),
-                obs_dict=self.obs_dict,
-            )
+    def _capture_step(self, action: torch.Tensor, active: torch.Tensor) -> None:
+        """Record :meth:`_step_body` (physics as raw substep launches) into a torch CUDA graph on the
+        env stream; Warp is told the capture is external so its launches join the same graph."""
+        import warp as wp
+
+        inputs = (action.clone(), active.clone())
+        graph = torch.cuda.CUDAGraph()
+        try:
+            with torch.cuda.graph(graph, stream=self._torch_stream, capture_error_mode="thread_local"):
+                wp.capture_begin(device=self.wp_device, stream=self._wp_stream, external=True,
+                                 capture_mode=wp.CaptureMode.THREAD_LOCAL)
+                try:
+                    output = self._step_body(*inputs, self._substeps)
+                finally:
+                    wp.capture_end(device=self.wp_device, stream=self._wp_stream)
+        except Exception as exc:  # noqa: BLE001 - the eager step computes the same, only slower
+            self._want_step_graph = False
+            self.step_graph_error = f"{type(exc).__name__}: {exc}"
+            return
+        self._step_graph, self._step_inputs, self._step_output = graph, inputs, output
+
+    def _step_body(self, action: torch.Tensor, active: torch.Tensor, physics: Callable[[], None]) -> StepOutput:
+        """One env step as a fixed sequence of device ops (no host reads), updating the env in place."""
+        task, sim = self.task, self.sim
+        saved = {name: view.clone() for name, view in self._state_views.items()}
+        sim.ctrl.copy_(task.action_to_ctrl(action, sim, self.state, self.t))
+        before = task.before_step(sim, self.state)
+        self._overflow.zero_()
+        physics()
+
+        t_next = self.t + active.to(torch.int64)
+        tr = task.transition(sim, action, before, self.state, t_next)
+        obs = task.observation(sim, tr.state, t_next).to(torch.float32)
+        reward = tr.reward.to(torch.float32)
+        nonfinite = (
+            ~torch.isfinite(sim.qpos).all(dim=1)
+            | ~torch.isfinite(sim.qvel).all(dim=1)
+            | ~torch.isfinite(obs).all(dim=1)
+            | ~torch.isfinite(reward)
+        ) & active
+        restore = ~active | nonfinite
+        for name, view in self._state_views.items():
+            view.copy_(_where(restore, saved[name], view))
+        _update_state(self.state, active, tr.state)
+        self.obs.copy_(torch.where((active & ~nonfinite)[:, None], obs, self.obs))
+        self.t.copy_(t_next)
+        # A copy, so that observations handed out are not changed by later steps (eager steps).
+        observed = self.obs.clone()
+        # Frozen and non-finite worlds were restored above, so their Dict entries stay as they were.
+        self._update_obs_dict(observed)
+        return StepOutput(
+            obs=observed,
+            reward=torch.where(active, reward, torch.zeros_like(reward)),
+            terminated=tr.terminated & active,
+            truncated=(t_next >= self.max_episode_steps) & active,
+            success=tr.success & active,
+            nonfinite=nonfinite,
+            overflow=torch.where(active, self._overflow, torch.zeros_like(self._overflow)),
+            obs_dict=self.obs_dict,
+        )
 
     def capacity_overflow(self, bits: torch.Tensor) -> torch.Tensor:
         """True where ``bits`` has a buffer-capacity overflow (constraints or contacts dropped);
@@ -368,7 +430,11 @@ def _where(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor
     return torch.where(mask.view(-1, *([1] * (a.dim() - 1))), a, b)
 
 
-def _where_state(mask: torch.Tensor, new: TaskState, old: TaskState) -> TaskState:
-    if not old:
-        return dict(new)
-    return {key: _where(mask, value, old[key]) if key in old else value for key, value in new.items()}
+def _update_state(state: TaskState, mask: torch.Tensor, new: TaskState) -> None:
+    """``state[key] <- new[key]`` where ``mask``, in place (a captured step reads the same tensors)."""
+    for key, value in new.items():
+        if key in state:
+            if value is not state[key]:
+                state[key].copy_(_where(mask, value, state[key]))
+        else:
+            state[key] = value.clone()

@@ -163,7 +163,7 @@ def test_config_rejects_unknown_and_inconsistent_fields():
 
 @pytest.mark.slow
 def test_compiled_losses_give_the_eager_updates():
-    """``compile_losses`` fuses kernels but must not change a single update (same draws, same numbers)."""
+    """``compile_losses`` (losses, optimiser steps and EMA) fuses kernels but must not change a single update."""
     from yoeo_policies.data import contextual_bandit_dataset
 
     sampler = NStepSampler(contextual_bandit_dataset(500), n=1)
@@ -178,10 +178,13 @@ def test_compiled_losses_give_the_eager_updates():
         torch.manual_seed(1)
         values = [float(learner.value_step(sampler.sample(64, 5))["value/loss"]) for _ in range(3)]
         values += [float(learner.action_value_step(sampler.sample(64, 5))["q/loss"]) for _ in range(3)]
-        runs.append((values, learner.actor.net.layers[0].weight.detach().clone()))
+        runs.append((values, [learner.actor.net.layers[0].weight.detach().clone(),
+                              learner.q.net.layers[1].weight.detach().clone(),
+                              learner.value_target.head.layers[1].weight.detach().clone()]))
     np.testing.assert_allclose(runs[1][0], runs[0][0], rtol=1e-5)
-    torch.testing.assert_close(runs[1][1], runs[0][1], rtol=1e-5, atol=1e-6)
-    assert runs[0][1].abs().sum() > 0
+    for compiled, eager in zip(runs[1][1], runs[0][1]):
+        torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-6)
+    assert runs[0][1][0].abs().sum() > 0
 
 
 def test_compile_losses_auto_compiles_on_cuda_only():

@@ -204,6 +204,26 @@ def test_gymnasium_backend_with_worker_processes() -> None:
     assert [r.episode_return for r in result.records] == [r.episode_return for r in sync.records]
 
 
+def test_gymnasium_backend_runs_the_policy_on_one_torch_thread_and_restores_the_setting() -> None:
+    """While the workers step, torch's intra-op threads would only contend with them."""
+    seen: list[int] = []
+    policy = hopper_policy()
+
+    def counting(obs):
+        seen.append(torch.get_num_threads())
+        return policy.act(obs)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        evaluate(counting, "hopper", episodes=2, backend="gymnasium", num_envs=2, vectorization="sync",
+                 max_episode_steps=5, progress=False)
+        # The first call is the probe that checks the policy's answer before anything is simulated.
+        assert len(seen) == 6 and set(seen[1:]) == {1} and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_auto_backend_is_warp_only_on_cuda() -> None:
     import warp as wp
 

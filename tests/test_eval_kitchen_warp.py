@@ -109,3 +109,21 @@ def test_kitchen_dict_policy_end_to_end_on_warp_and_gymnasium() -> None:
         assert result.env_kwargs == {"tasks_to_complete": list(D4RL_KITCHEN_TASKS)}
         assert [r.length for r in result.records] == [4, 4] and result.score() == 0.0
     assert [r.episode_return for r in warp_results[0].records] == [r.episode_return for r in gym_result.records]
+
+
+def test_kitchen_task_state_is_updated_in_place_across_steps_and_resets() -> None:
+    """The task state (observation noise, remaining and completed tasks) keeps its tensors through steps and
+    partial resets, which a captured env step relies on; a reset world gets its fresh episode state."""
+    from evaluation.warp_env import WarpBatchEnv
+
+    env = WarpBatchEnv(get_task("kitchen"), nworld=2, device="cpu", dict_observations=True)
+    env.reset(seeds=[5, 6])
+    tensors = dict(env.state)
+    noise0 = env.state["obs_noise"].clone()
+    env.step(torch.zeros(2, 9))
+    env.state["remaining"][1] = False  # as if world 1 had completed its tasks
+    env.reset(seeds=[None, 9], mask=np.array([False, True]))
+    assert set(env.state) == set(tensors) and all(env.state[k] is v for k, v in tensors.items())
+    assert env.state["remaining"][1].sum() == len(D4RL_KITCHEN_TASKS)
+    torch.testing.assert_close(env.state["obs_noise"][0], noise0[0])
+    assert not torch.equal(env.state["obs_noise"][1], noise0[1])

@@ -98,3 +98,26 @@ def test_frozen_worlds_stay_put_and_others_are_unaffected() -> None:
         assert out.reward[2] == 0 and not out.terminated[2] and not out.truncated[2]
     assert torch.equal(env.sim.qpos[2], frozen_qpos) and torch.equal(env.obs[2], frozen_obs)
     assert int(env.t[2]) == 0 and int(env.t[1]) == 40
+
+
+def test_step_outputs_are_not_changed_by_later_steps_and_resets_keep_the_state_tensors() -> None:
+    """The env updates its state in place (what a captured step needs), yet hands out observations that later
+    steps and resets leave alone; the task state's tensors survive resets (a captured step reads them)."""
+    task = get_task("Hopper-v5")
+    env = WarpBatchEnv(task, 3, device="cpu")
+    first = env.reset(seeds=0)
+    kept = first.clone()
+    out = env.step(torch.full((3, task.act_dim), 0.5))
+    kept_step = out.obs.clone()
+    tensors = {key: value for key, value in env.state.items()}
+    env.step(torch.full((3, task.act_dim), -0.5))
+    env.reset(seeds=7, mask=np.array([True, False, True]))
+    assert torch.equal(first, kept) and torch.equal(out.obs, kept_step)
+    assert not torch.equal(env.obs, kept_step)
+    assert all(env.state[key] is value for key, value in tensors.items())
+    assert not env.uses_step_graph and env.step_graph_error is None
+
+
+def test_step_graph_needs_cuda() -> None:
+    with pytest.raises(ValueError, match="step_graph=True needs a CUDA device"):
+        WarpBatchEnv(get_task("HalfCheetah-v5"), 2, device="cpu", step_graph=True)

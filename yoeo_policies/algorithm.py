@@ -10,6 +10,7 @@ Every step is a fixed sequence of tensor ops with no host synchronisation, so it
 from __future__ import annotations
 
 import copy
+from typing import Callable
 
 import torch
 from torch import nn
@@ -38,6 +39,11 @@ def quantile_huber_loss(
     return (weight * huber / kappa).mean(dim=3).sum(dim=2).mean(dim=1)
 
 
+def _ema_update(targets: list[torch.Tensor], sources: list[torch.Tensor], rate: float) -> None:
+    """``target <- target + rate * (source - target)`` for every pair (the EMA target network update)."""
+    torch._foreach_lerp_(targets, sources, rate)
+
+
 def soft_upper_bound(bound: torch.Tensor, q_values: torch.Tensor, temperature: float) -> torch.Tensor:
     """Eq. 3's soft constraint ``T log[exp(Y/T) + sum_k exp(Q_k/T)]``; ``bound (E, B)``, ``q_values (E, B, K)``."""
     logits = torch.cat([bound.unsqueeze(-1), q_values], dim=-1) / temperature
@@ -56,29 +62,56 @@ class YOEOLearner(nn.Module):
         self.q = ActionValueEnsemble(obs_dim, act_dim, qc.ensemble_size, qc.hidden)
         self.actor = DeterministicActor(obs_dim, act_dim, ac.hidden)
         self._optimizers: dict[str, torch.optim.Optimizer] = {}
+        self._optimizer_steps: dict[str, Callable[[], object]] = {}
+        self._compiled_updates = False
+        self._capturable = False
+        self._ema = _ema_update
         # Y levels of the stage-2 step (target median, tau_1, tau_2), kept on the module's device so that a
         # captured step makes no host-to-device copy.
         levels = torch.tensor([qc.target_quantile, qc.actor_quantile, qc.uniform_quantile])
         self.register_buffer("stage2_levels", levels, persistent=False)
 
-    def compile_losses(self) -> None:
+    def compile_losses(self, autotune: bool = False) -> None:
         """Fuse the three loss computations (forward and backward) with ``torch.compile``.
 
         Only the losses are compiled; backward, the fused optimisers and the EMA stay as they are, so the step
         can still be captured in a CUDA graph. Random draws use the eager generator (Inductor's
-        ``fallback_random``), which keeps them capture-safe and seeded like the eager step.
+        ``fallback_random``), which keeps them capture-safe and seeded like the eager step. ``autotune`` also
+        lets Inductor benchmark Triton matmul templates with fused epilogues (much longer compilation).
+
+        The optimiser steps and the EMA update are compiled too (:meth:`compile_updates`).
         """
-        options = {"fallback_random": True}
+        options: dict[str, object] = {"fallback_random": True}
+        if autotune:
+            options.update({"max_autotune": True, "max_autotune_gemm": True})
         self.value_loss = torch.compile(self.value_loss, dynamic=False, options=options)  # type: ignore[method-assign]
         self.action_value_loss = torch.compile(  # type: ignore[method-assign]
             self.action_value_loss, dynamic=False, options=options)
         self.actor_loss = torch.compile(self.actor_loss, dynamic=False, options=options)  # type: ignore[method-assign]
+        self.compile_updates()
+
+    def compile_updates(self) -> None:
+        """Compile the optimiser steps and the EMA update with ``torch.compile``.
+
+        Inductor fuses each into one kernel over all parameters, where torch's fused multi-tensor Adam runs a
+        dozen thread blocks for networks this size (46 us of a 480 us stage-1 step on an H100). The optimisers
+        are recreated as multi-tensor (``foreach``) ones for that: call this before training or before
+        restoring optimiser state.
+        """
+        self._compiled_updates = True
+        self._ema = torch.compile(_ema_update, dynamic=False)
+        if self._optimizers:
+            self.make_optimizers(capturable=self._capturable)
 
     # ------------------------------------------------------------------ optimisers
     def make_optimizers(self, capturable: bool = False) -> None:
         """(Re)create the three optimisers on the module's current device."""
         vc, qc, ac = self.config.value, self.config.action_value, self.config.actor
-        fused = {"capturable": True, "fused": True} if capturable else {}
+        self._capturable = capturable
+        if self._compiled_updates:  # the multi-tensor step, which torch.compile fuses
+            fused: dict[str, bool] = {"capturable": capturable, "foreach": True}
+        else:
+            fused = {"capturable": True, "fused": True} if capturable else {}
         self._optimizers["value"] = torch.optim.Adam(self.value.parameters(), lr=vc.lr, eps=vc.adam_eps, **fused)
         kernels, biases = kernels_and_biases(self.q)
         # TFA's decoupled decay is w <- w - wd * w per step; torch's AdamW applies lr * wd, hence wd / lr.
@@ -88,6 +121,10 @@ class YOEOLearner(nn.Module):
             **fused,
         )
         self._optimizers["actor"] = torch.optim.Adam(self.actor.parameters(), lr=ac.lr, eps=ac.adam_eps, **fused)
+        self._optimizer_steps = {
+            name: torch.compile(optimizer.step) if self._compiled_updates else optimizer.step
+            for name, optimizer in self._optimizers.items()
+        }
 
     @property
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
@@ -114,13 +151,10 @@ class YOEOLearner(nn.Module):
         losses = self.value_loss(batch)
         optimizer.zero_grad(set_to_none=False)
         losses.sum().backward()
-        optimizer.step()
+        self._optimizer_steps["value"]()
         with torch.no_grad():
-            torch._foreach_lerp_(
-                list(self.value_target.parameters()),
-                list(self.value.parameters()),
-                self.config.value.target_update_rate,
-            )
+            self._ema(list(self.value_target.parameters()), list(self.value.parameters()),
+                      self.config.value.target_update_rate)
         return {"value/loss": losses.detach().mean()}
 
     # ------------------------------------------------------------------ stage 2
@@ -201,12 +235,12 @@ class YOEOLearner(nn.Module):
         loss, metrics = self.action_value_loss(batch)
         q_optimizer.zero_grad(set_to_none=False)
         loss.backward()
-        q_optimizer.step()
+        self._optimizer_steps["q"]()
 
         actor_params = list(self.actor.parameters())
         actor_loss = self.actor_loss(batch.observations[0])
         actor_optimizer.zero_grad(set_to_none=False)
         actor_loss.backward(inputs=actor_params)
-        actor_optimizer.step()
+        self._optimizer_steps["actor"]()
         metrics["actor/loss"] = actor_loss.detach()
         return metrics

@@ -230,7 +230,7 @@ class AdroitTask(Task):
         """``ctrl = act_mean + clip(a, -1, 1) * act_rng`` in float64 (NumPy's promotion)."""
         self._ensure_ids()
         a = torch.clamp(action, -1.0, 1.0).to(torch.float64)
-        return self.act_mean.to(a.device) + a * self.act_rng.to(a.device)
+        return self.device_constant(self.act_mean, a.device) + a * self.device_constant(self.act_rng, a.device)
 
     def dense_reward(self, sim: Sim, state: TaskState) -> torch.Tensor:
         """Batched dense reward of ``step``, shape ``(nworld,)``."""

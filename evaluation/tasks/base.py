@@ -211,7 +211,22 @@ class Task(abc.ABC):
         # Worker processes of the gymnasium backend receive the task; they rebuild the env lazily.
         state = dict(self.__dict__)
         state.pop("reference_env", None)
+        state.pop("_device_constants", None)
         return state
+
+    def device_constant(self, value: Any, device: torch.device, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """A host constant of the task (a tensor, array or index list) on ``device``, copied once.
+
+        The per-step functions read their constants through this, so that a step makes no host-to-device
+        copy: such a copy would stall the host every step and cannot be captured in a CUDA graph.
+        """
+        cache: dict[tuple[int, str, Any], tuple[Any, torch.Tensor]] = self.__dict__.setdefault("_device_constants", {})
+        key = (id(value), str(device), dtype)
+        hit = cache.get(key)
+        if hit is None or hit[0] is not value:
+            tensor = torch.as_tensor(value)
+            hit = cache[key] = (value, tensor.to(device=device, dtype=dtype or tensor.dtype))
+        return hit[1]
 
     # ---- the Gymnasium side -------------------------------------------------------------------
 

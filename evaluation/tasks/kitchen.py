@@ -242,8 +242,8 @@ class FrankaKitchen(Task):
         desired: dict[str, torch.Tensor] = {}
         for task in self.tasks:
             k = KITCHEN_TASKS.index(task)
-            achieved[task] = qpos[:, c["indices"][k]]
-            desired[task] = c["goals"][k].to(device=qpos.device, dtype=qpos.dtype).repeat(nworld, 1)
+            achieved[task] = qpos[:, self.device_constant(c["indices"][k], qpos.device)]
+            desired[task] = self.device_constant(c["goals"][k], qpos.device, qpos.dtype).repeat(nworld, 1)
         return {"observation": observation, "achieved_goal": achieved, "desired_goal": desired}
 
     def action_to_ctrl(
@@ -253,13 +253,13 @@ class FrankaKitchen(Task):
         c = self._constants()
         device = action.device
         a = torch.clamp(action, -1.0, 1.0).to(torch.float64)
-        vel = c["act_mid"].to(device) + a * c["act_rng"].to(device)
-        vel_bound = c["vel_bound"].to(device)
+        vel = self.device_constant(c["act_mid"], device) + a * self.device_constant(c["act_rng"], device)
+        vel_bound = self.device_constant(c["vel_bound"], device)
         vel = torch.clamp(vel, vel_bound[:, 0], vel_bound[:, 1])
         noise = self._noise_row(state, t)[:, :_ROBOT_DOF].to(torch.float64)
         last_robot_qpos = sim.qpos[:, :_ROBOT_DOF].to(torch.float64) + noise
         ctrl = last_robot_qpos + vel * self.dt
-        pos_bound = c["pos_bound"].to(device)
+        pos_bound = self.device_constant(c["pos_bound"], device)
         return torch.clamp(ctrl, pos_bound[:, 0], pos_bound[:, 1])
 
     def task_distances(self, sim: Sim) -> torch.Tensor:
@@ -267,7 +267,8 @@ class FrankaKitchen(Task):
         c = self._constants()
         cols = []
         for idx, goal in zip(c["indices"], c["goals"]):
-            diff = sim.qpos[:, idx] - goal.to(device=sim.qpos.device, dtype=sim.qpos.dtype)
+            qpos = sim.qpos
+            diff = qpos[:, self.device_constant(idx, qpos.device)] - self.device_constant(goal, qpos.device, qpos.dtype)
             cols.append(torch.linalg.vector_norm(diff, dim=1))
         return torch.stack(cols, dim=1)
 

@@ -1,4 +1,4 @@
-"""Ensembles of MLPs evaluated as batched tensors: one ``baddbmm`` per layer for all members."""
+"""Ensembles of MLPs evaluated as batched tensors: one batched matmul per layer for all members."""
 
 from __future__ import annotations
 
@@ -35,7 +35,9 @@ class EnsembleLinear(nn.Module):
             self.bias.zero_()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.baddbmm(self.bias, x, self.weight)
+        # bmm then add rather than baddbmm: baddbmm first copies the broadcast bias into its output (a kernel
+        # per layer), while a separate add fuses with the activation that follows under torch.compile.
+        return torch.bmm(x, self.weight) + self.bias
 
     def extra_repr(self) -> str:
         return f"ensemble_size={self.ensemble_size}, in={self.in_features}, out={self.out_features}"

@@ -1,0 +1,96 @@
+"""Where a YOEO training step's GPU time goes: kernels per step, kernel time per step, and the costliest kernels.
+
+The wall time of a captured step is the sum of its kernels' run times plus the gaps between them. This script
+profiles a few replayed steps (CUDA graph, compiled losses, as training runs them) with the torch profiler and
+prints, per stage and matmul precision, the kernel count and total kernel time per step next to the wall time,
+then the kernels that cost most. Kernel time close to wall time means the step is compute-bound; far below it
+means launch gaps dominate and fewer, larger kernels are the way down.
+
+    python bench/profile_training_step.py --device cuda --tf32 off on --json prof.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+from bench_training import random_dataset, timed
+from yoeo_policies.algorithm import YOEOLearner
+from yoeo_policies.capture import CapturedStep
+from yoeo_policies.config import YOEOConfig
+from yoeo_policies.data.nstep import NStepSampler
+from yoeo_policies.trainer import cuda_matmul_tf32
+
+
+def kernel_table(step, steps: int) -> tuple[int, float, list[tuple[str, float, int]]]:
+    """Profile ``steps`` calls of ``step``; returns (kernels per step, kernel us per step, top kernels)."""
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        for _ in range(steps):
+            step()
+        torch.cuda.synchronize()
+    per_name: dict[str, list[float]] = defaultdict(list)
+    for event in prof.events():
+        if event.device_type == torch.autograd.DeviceType.CUDA and event.device_time > 0:
+            per_name[event.name].append(event.device_time)
+    count = sum(len(v) for v in per_name.values())
+    total = sum(sum(v) for v in per_name.values())
+    top = sorted(((name, sum(v) / steps, len(v) // steps) for name, v in per_name.items()),
+                 key=lambda row: -row[1])[:10]
+    return count // steps, total / steps, top
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--obs-dim", type=int, default=11)
+    parser.add_argument("--act-dim", type=int, default=3)
+    parser.add_argument("--tf32", nargs="+", default=["off", "on"], choices=["off", "on"])
+    parser.add_argument("--no-compile", action="store_true", help="profile the uncompiled losses")
+    parser.add_argument("--autotune", nargs="+", default=["off"], choices=["off", "on"],
+                        help="compile the losses with Inductor's matmul autotuning off and/or on")
+    parser.add_argument("--steps", type=int, default=20, help="profiled steps per row")
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    if device.type != "cuda":
+        raise SystemExit("profile_training_step.py profiles CUDA kernels; pass a CUDA device")
+    torch.manual_seed(0)
+    sampler = NStepSampler(random_dataset(args.obs_dim, args.act_dim, 200_000), device=device)
+    rows = []
+    for precision, autotune in [(p, a) for a in args.autotune for p in args.tf32]:
+        with cuda_matmul_tf32(precision == "on"):
+            learner = YOEOLearner(args.obs_dim, args.act_dim, YOEOConfig()).to(device)
+            learner.make_optimizers(capturable=True)
+            if not args.no_compile:
+                learner.compile_losses(autotune=autotune == "on")
+            stages = {"stage 1": lambda: learner.value_step(sampler.sample(100, 5)),
+                      "stage 2": lambda: learner.action_value_step(sampler.sample(100, 5))}
+            for stage, fn in stages.items():
+                step = CapturedStep(fn, capture=True)
+                wall_ms = timed(step, 1000, device)
+                kernels, kernel_us, top = kernel_table(step, args.steps)
+                rows.append({"tf32": precision, "autotune": autotune, "stage": stage, "wall_ms": wall_ms, "kernels": kernels,
+                             "kernel_us": kernel_us, "top": top})
+    print(f"\nYOEO step profile, {torch.cuda.get_device_name(device)}, torch {torch.__version__}, "
+          f"compiled losses: {not args.no_compile}, CUDA graph\n")
+    print("| stage | TF32 | autotuned | wall ms/step | kernels/step | kernel time us/step | gaps us/step |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['stage']} | {r['tf32']} | {r['autotune']} | {r['wall_ms']:.3f} | {r['kernels']} | {r['kernel_us']:.0f} | "
+              f"{r['wall_ms'] * 1e3 - r['kernel_us']:.0f} |")
+    for r in rows:
+        print(f"\n{r['stage']}, TF32 {r['tf32']}, autotuned {r['autotune']}: costliest kernels (us per step, launches per step)")
+        for name, us, n in r["top"]:
+            print(f"  {us:7.1f}  x{n:<3} {name[:110]}")
+    if args.json:
+        with open(args.json, "w") as handle:
+            json.dump({"device": torch.cuda.get_device_name(device), "rows": rows}, handle, indent=2)
+
+
+if __name__ == "__main__":
+    main()
