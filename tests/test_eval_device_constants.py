@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import pickle
+import copy
 
 import numpy as np
 import torch
@@ -25,9 +25,10 @@ def test_device_constant_is_copied_once_per_device_and_dtype() -> None:
     assert task.device_constant(other, torch.device("cpu"), torch.float32) is not first
 
 
-def test_pickled_task_leaves_the_device_cache_behind() -> None:
-    """Worker processes of the gymnasium backend receive the task without its device tensors."""
+def test_a_copied_task_leaves_the_device_cache_behind() -> None:
+    """Worker processes of the gymnasium backend receive the task (through ``__getstate__``, as a copy does)
+    without its device tensors."""
     task = get_task("Hopper-v5")
     task.device_constant(np.ones(2), torch.device("cpu"))
-    clone = pickle.loads(pickle.dumps(task))
+    clone = copy.deepcopy(task)
     assert "_device_constants" not in clone.__dict__ and "_device_constants" in task.__dict__

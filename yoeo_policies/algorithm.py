@@ -74,12 +74,11 @@ class YOEOLearner(nn.Module):
     def compile_losses(self, autotune: bool = False) -> None:
         """Fuse the three loss computations (forward and backward) with ``torch.compile``.
 
-        Only the losses are compiled; backward, the fused optimisers and the EMA stay as they are, so the step
-        can still be captured in a CUDA graph. Random draws use the eager generator (Inductor's
-        ``fallback_random``), which keeps them capture-safe and seeded like the eager step. ``autotune`` also
-        lets Inductor benchmark Triton matmul templates with fused epilogues (much longer compilation).
-
-        The optimiser steps and the EMA update are compiled too (:meth:`compile_updates`).
+        The losses and, through :meth:`compile_updates`, the optimiser steps and the EMA update are compiled;
+        the step stays a fixed sequence of kernels, so it can still be captured in a CUDA graph. Random draws
+        use the eager generator (Inductor's ``fallback_random``), which keeps them capture-safe and seeded like
+        the eager step. ``autotune`` also lets Inductor benchmark Triton matmul templates with fused epilogues
+        (much longer compilation; not measured yet).
         """
         options: dict[str, object] = {"fallback_random": True}
         if autotune:
@@ -94,7 +93,7 @@ class YOEOLearner(nn.Module):
         """Compile the optimiser steps and the EMA update with ``torch.compile``.
 
         Inductor fuses each into one kernel over all parameters, where torch's fused multi-tensor Adam runs a
-        dozen thread blocks for networks this size (46 us of a 480 us stage-1 step on an H100). The optimisers
+        dozen thread blocks for networks this size (46 us of a 486 us stage-1 step on an H100). The optimisers
         are recreated as multi-tensor (``foreach``) ones for that: call this before training or before
         restoring optimiser state.
         """
