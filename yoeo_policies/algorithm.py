@@ -94,8 +94,8 @@ class YOEOLearner(nn.Module):
 
         Inductor fuses each into a few Triton kernels over all parameters, where torch's fused multi-tensor
         Adam, in 65,536-element chunks, runs about 14 thread blocks for networks this size (46 us of a 486 us
-        stage-1 step on an H100). The optimisers are recreated as multi-tensor (``foreach``) ones for that: call this before training or before
-        restoring optimiser state.
+        stage-1 step on an H100). The optimisers are recreated as multi-tensor (``foreach``) ones for that:
+        call this before training or before restoring optimiser state.
         """
         self._compiled_updates = True
         self._ema = torch.compile(_ema_update, dynamic=False)
