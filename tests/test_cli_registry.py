@@ -95,3 +95,18 @@ def test_publish_attaches_a_results_file_and_reports_errors(tmp_path: Path, regi
                  "--episodes", "1"]) == 2
     assert "not the checkpoint's environment Hopper-v5" in capsys.readouterr().err
     assert Registry(registry_dir).revisions("yoeo/h") == ["v1"]
+
+
+def test_registry_prune_command(tmp_path: Path, registry_dir: Path, capsys) -> None:
+    run = hopper_checkpoint(tmp_path / "run")
+    for _ in range(2):
+        assert main(["publish", str(run), "--id", "yoeo/hopper-tiny"]) == 0
+    capsys.readouterr()
+    assert main(["registry", "prune", "--registry", str(registry_dir), "--dry-run"]) == 0
+    assert "would remove yoeo/hopper-tiny@r1" in capsys.readouterr().out
+    assert Registry(registry_dir).revisions("yoeo/hopper-tiny") == ["r1", "r2"]
+    assert main(["registry", "prune", "--registry", str(registry_dir), "yoeo/hopper-tiny"]) == 0
+    assert "1 revision(s) removed" in capsys.readouterr().out
+    assert Registry(registry_dir).revisions("yoeo/hopper-tiny") == ["r2"]
+    assert main(["registry", "prune", "--registry", str(registry_dir), "yoeo/nothing"]) == 2
+    assert "no policy yoeo/nothing" in capsys.readouterr().err

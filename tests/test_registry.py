@@ -630,3 +630,41 @@ def test_push_and_pull_through_an_offline_hub(checkpoint: Path, tmp_path: Path, 
     blob.write_bytes(bytes(data))
     with pytest.raises(RegistryIntegrityError, match="model.safetensors has sha256"):
         load_policy("yoeo/hopper-toy@r1")
+
+
+def test_prune_keeps_the_newest_revisions_and_never_reuses_names(checkpoint: Path, tmp_path: Path,
+                                                                 isolated: Path) -> None:
+    registry = Registry(isolated)
+    other = make_checkpoint(tmp_path / "other", seed=5)
+    for source in (checkpoint, other, checkpoint):
+        registry.publish(source, "yoeo/p")
+    registry.publish(other, "yoeo/q")
+    assert registry.prune(dry_run=True) == ["yoeo/p@r1", "yoeo/p@r2"]
+    assert registry.revisions("yoeo/p") == ["r1", "r2", "r3"]
+    assert registry.prune(["yoeo/p"], keep=2) == ["yoeo/p@r1"]
+    assert registry.prune() == ["yoeo/p@r2"]
+    assert registry.revisions("yoeo/p") == ["r3"] and registry.revisions("yoeo/q") == ["r1"]
+    obs = observations()
+    np.testing.assert_array_equal(load_policy("yoeo/p").act(obs), ActorPolicy.from_pretrained(checkpoint).act(obs))
+    with pytest.raises(PolicyNotFoundError, match="has revisions r3 but not 'r1'"):
+        registry.resolve("yoeo/p@r1")
+    assert registry.publish(other, "yoeo/p").revision == "r4"
+    # the revision the latest pointer names stays even when it is not the newest published
+    (isolated / "yoeo" / "p" / "latest").write_text("r3\n")
+    assert registry.prune(["yoeo/p"]) == [] and registry.revisions("yoeo/p") == ["r3", "r4"]
+    assert not [p for p in (isolated / "yoeo" / "p").iterdir() if p.name.endswith(".tmp")]
+
+
+def test_prune_refuses_bad_input_and_read_only_registries(checkpoint: Path, isolated: Path) -> None:
+    registry = Registry(isolated)
+    registry.publish(checkpoint, "yoeo/p")
+    registry.publish(checkpoint, "yoeo/p")
+    with pytest.raises(ValueError, match="keep must be an integer >= 1"):
+        registry.prune(keep=0)
+    with pytest.raises(PolicyNotFoundError, match="no policy yoeo/absent"):
+        registry.prune(["yoeo/absent"])
+    read_only = Registry(isolated, read_only=True)
+    assert read_only.prune(dry_run=True) == ["yoeo/p@r1"]
+    with pytest.raises(ReadOnlyRegistryError):
+        read_only.prune()
+    assert registry.revisions("yoeo/p") == ["r1", "r2"]

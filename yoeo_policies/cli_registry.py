@@ -1,4 +1,4 @@
-"""``yoeo registry list``, ``yoeo registry size`` and ``yoeo publish``: the command line of the policy registry."""
+"""``yoeo registry list``, ``size``, ``prune`` and ``yoeo publish``: the command line of the policy registry."""
 
 from __future__ import annotations
 
@@ -90,6 +90,19 @@ def cmd_registry_size(args: argparse.Namespace) -> int:
     return 0 if budget is None or size.within(budget) else 1
 
 
+def cmd_registry_prune(args: argparse.Namespace) -> int:
+    """Remove all but the newest ``--keep`` revisions of the named policies (default: all) of a registry."""
+    from .registry import Registry
+
+    registry = Registry(args.registry)
+    removed = registry.prune(args.ids or None, keep=args.keep, dry_run=args.dry_run)
+    for policy_id in removed:
+        print(f"{'would remove' if args.dry_run else 'removed'} {policy_id}")
+    print(f"{len(removed)} revision(s) {'would be removed' if args.dry_run else 'removed'}; every policy keeps its "
+          "latest revision")
+    return 0
+
+
 def _slim_modules(text: str | None) -> list[str] | None:
     if text is None:
         return None
@@ -170,6 +183,13 @@ def add_commands(subparsers: Any) -> None:
                         "for the shipped registry, no budget for --registry)")
     q.add_argument("--json", action="store_true", help="print the sizes as JSON")
     q.set_defaults(func=_guarded(cmd_registry_size))
+    q = commands.add_parser("prune", help="remove superseded revisions (all but each policy's newest) from a registry")
+    q.add_argument("--registry", required=True,
+                   help="registry directory to prune (the shipped one is yoeo_policies/pretrained/ in a checkout)")
+    q.add_argument("ids", nargs="*", help="policy ids (org/name) to prune (default: every policy)")
+    q.add_argument("--keep", type=int, default=1, help="newest revisions to keep per policy (>= 1; default 1)")
+    q.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
+    q.set_defaults(func=_guarded(cmd_registry_prune))
 
     p = subparsers.add_parser("publish", help="publish a checkpoint (with its scores) as a new registry revision")
     p.add_argument("directory", help="training output or checkpoint directory")

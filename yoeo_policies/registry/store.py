@@ -664,6 +664,50 @@ class Registry:
         return self.publish(source.path, source.id.with_revision(None), eval_results, revision=revision,
                             policy_kind=source.policy_kind, derived_from=str(source.id))
 
+    def prune(self, policy_ids: Sequence[str | PolicyId] | None = None, keep: int = 1,
+              dry_run: bool = False) -> list[str]:
+        """Remove all but the ``keep`` newest revisions of each policy (of ``policy_ids``, default all).
+
+        For a registry that ships in a package, where a superseded revision (the same checkpoint re-scored, an
+        older training run) only takes space. The revision the ``latest`` pointer names is always kept, and
+        revision names are never reused: the next publish still numbers after the removed ones' successors.
+        Each revision goes under the policy's lock, renamed away first, so a reader sees it whole or not at all.
+
+        Returns:
+            the removed (with ``dry_run``: the removable) ids, ``org/name@rN``, oldest first per policy.
+        Raises:
+            ValueError: ``keep`` < 1.
+            PolicyNotFoundError: a named policy is not here.
+            RegistryError: the registry is read-only (not with ``dry_run``).
+        """
+        if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
+            raise ValueError(f"keep must be an integer >= 1 (the latest revision always stays), got {keep!r}")
+        if not dry_run:
+            self._writable("prune revisions")
+        if policy_ids is None:
+            pids = sorted({entry.id.with_revision(None) for entry in self.entries()}, key=str)
+        else:
+            pids = [parse_policy_id(pid).with_revision(None) for pid in policy_ids]
+            for pid in pids:
+                if not self.revisions(pid):
+                    raise PolicyNotFoundError(self.describe_absence(pid))
+        removed: list[str] = []
+        for pid in pids:
+            policy_dir = self._policy_dir(pid)
+            with _exclusive(policy_dir / ".lock") if not dry_run else contextlib.nullcontext(True):
+                revisions = self.revisions(pid)
+                latest = self.latest_revision(pid)
+                stale = [name for name in revisions[:-keep] if name != latest]
+                for name in stale:
+                    removed.append(str(pid.with_revision(name)))
+                    if dry_run:
+                        continue
+                    doomed = policy_dir / f".{name}.pruned.tmp"
+                    os.rename(policy_dir / name, doomed)
+                    fsync_dir(policy_dir)
+                    shutil.rmtree(doomed)
+        return removed
+
     @staticmethod
     def _next_revision(policy_dir: Path) -> str:
         numbers = [int(m.group(1)) for child in policy_dir.iterdir()
