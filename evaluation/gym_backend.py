@@ -19,9 +19,10 @@ from evaluation.reference import ReferenceScore
 from evaluation.results import EpisodeRecord
 from evaluation.tasks.base import Task
 
-_NONFINITE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
-                       mujoco.mjtWarning.mjWARN_BADQACC)  # fmt: skip
-_OVERFLOW_WARNINGS = (mujoco.mjtWarning.mjWARN_CONTACTFULL, mujoco.mjtWarning.mjWARN_CNSTRFULL)
+_NONFINITE_WARNINGS = np.array([int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                                 mujoco.mjtWarning.mjWARN_BADQACC)])  # fmt: skip
+_OVERFLOW_WARNINGS = np.array([int(w) for w in (mujoco.mjtWarning.mjWARN_CONTACTFULL,
+                                                mujoco.mjtWarning.mjWARN_CNSTRFULL)])
 
 
 class EvalInfo(gym.Wrapper):
@@ -36,19 +37,18 @@ class EvalInfo(gym.Wrapper):
         super().__init__(env)
         self._task = task
 
-    def _counts(self, warnings: Sequence[mujoco.mjtWarning]) -> int:
-        data = self.env.unwrapped.data
-        return sum(int(data.warning[int(w)].number) for w in warnings)
-
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
-        bad, full = self._counts(_NONFINITE_WARNINGS), self._counts(_OVERFLOW_WARNINGS)
+        # One read of the warning counters before and after (a live view of mjData.warning[*].number)
+        # instead of a Python call per warning, about 8 us per step, a sixth of a HalfCheetah step.
+        before = self.env.unwrapped.data.warning.number.copy()
         obs, reward, terminated, truncated, info = self.env.step(action)
+        grown = self.env.unwrapped.data.warning.number - before
         info = dict(info)
         info["eval_success"] = bool(self._task.info_success(info))
         info["eval_nonfinite"] = bool(
-            self._counts(_NONFINITE_WARNINGS) > bad or not _all_finite(obs) or not np.isfinite(reward)
+            grown[_NONFINITE_WARNINGS].sum() > 0 or not _all_finite(obs) or not np.isfinite(reward)
         )
-        info["eval_overflow"] = bool(self._counts(_OVERFLOW_WARNINGS) > full)
+        info["eval_overflow"] = bool(grown[_OVERFLOW_WARNINGS].sum() > 0)
         return obs, reward, terminated, truncated, info
 
 

@@ -229,3 +229,32 @@ def test_auto_backend_is_warp_only_on_cuda() -> None:
 
     expected = "warp" if wp.is_cuda_available() else "gymnasium"
     assert evaluation.resolve_backend("auto") == expected
+
+
+def test_gymnasium_eval_info_flags_mujoco_warnings_raised_during_the_step() -> None:
+    """A bad qvel (MuJoCo warns and resets the state itself) and a full contact buffer are flagged on the step
+    they happen in, and only there."""
+    import mujoco
+
+    from evaluation.gym_backend import EvalInfo, make_eval_env
+
+    task = get_task("hopper")
+    env = make_eval_env(task)
+    env.reset(seed=0)
+    action = np.zeros(task.act_dim, dtype=np.float32)
+    assert not env.step(action)[4]["eval_nonfinite"]
+    env.unwrapped.data.qvel[0] = 1e12  # beyond mjMAXVAL: mj_checkVel warns and resets
+    info = env.step(action)[4]
+    assert info["eval_nonfinite"] and not info["eval_overflow"]
+    assert not env.step(action)[4]["eval_nonfinite"]
+
+    class FullContacts(gym.Wrapper):
+        def step(self, action):
+            out = self.env.step(action)
+            self.env.unwrapped.data.warning[int(mujoco.mjtWarning.mjWARN_CONTACTFULL)].number += 1
+            return out
+
+    full = EvalInfo(FullContacts(task.make_env()), task)
+    full.reset(seed=0)
+    info = full.step(action)[4]
+    assert info["eval_overflow"] and not info["eval_nonfinite"]
