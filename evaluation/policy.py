@@ -10,6 +10,8 @@ the simulator's device from ``warp``), and its leaves must be exactly the env's 
 
 from __future__ import annotations
 
+import functools
+import inspect
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
@@ -142,6 +144,11 @@ class PolicyAdapter:
             self._act = policy
         else:
             raise TypeError(f"policy {name!r} has no act(obs_batch) method and is not callable")
+        self._act_device = self._act
+        if _accepts_keyword(self._act, "check_finite"):
+            # yoeo-policies' policies check observations for NaN/inf, which for a CUDA tensor makes the host wait
+            # for the GPU at every step; the warp backend (the torch path) hands out finite observations only.
+            self._act_device = functools.partial(self._act, check_finite=False)
         self.policy = policy
         self.name = name
         self.layout: ObservationLayout | None = observation_layout(policy)
@@ -216,7 +223,7 @@ class PolicyAdapter:
         """Actions for a torch batch (or a dict of them), as a float tensor on the observations' device."""
         device = _first_leaf(obs).device
         with torch.no_grad():
-            out = self._act(obs)
+            out = self._act_device(obs)
         if isinstance(out, torch.Tensor):
             out = out.detach()
         else:
@@ -232,6 +239,17 @@ class PolicyAdapter:
             out = out.detach().cpu().numpy()
         out = np.asarray(out)
         return out if np.issubdtype(out.dtype, np.floating) else out.astype(np.float32)
+
+
+def _accepts_keyword(fn: Callable[..., Any], name: str) -> bool:
+    """Whether ``fn`` takes the keyword argument ``name``."""
+    try:
+        parameters = inspect.signature(fn).parameters
+    except (TypeError, ValueError):  # builtins and some C callables have no signature
+        return False
+    parameter = parameters.get(name)
+    return parameter is not None and parameter.kind in (inspect.Parameter.KEYWORD_ONLY,
+                                                        inspect.Parameter.POSITIONAL_OR_KEYWORD)
 
 
 def check_action_shape(actions: Any, batch: int, act_dim: int, policy: str, task: Task) -> None:

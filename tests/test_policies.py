@@ -333,3 +333,39 @@ def test_policies_on_cuda_keep_torch_inputs_on_device_and_match_cpu(trio) -> Non
     np.testing.assert_array_equal(nonparametric.act(obs), cpu_np)  # NumPy in, NumPy out, from CUDA networks
     np.testing.assert_allclose(actor.act(obs_cuda).cpu().numpy(), cpu_actor, atol=1e-5)
     assert critic.q_values(obs_cuda, actor.act(obs_cuda)).is_cuda
+
+
+def test_check_finite_false_skips_only_the_nan_check(trio) -> None:
+    """The evaluation backends skip the NaN/inf check (a host wait for CUDA tensors); shape and dtype checks stay,
+    and finite observations give the same actions either way."""
+    actor, nonparametric, _, _ = trio
+    obs = torch.from_numpy(observations(5)).float()
+    for policy in (actor, nonparametric):
+        torch.testing.assert_close(policy.act(obs, check_finite=False), policy.act(obs), rtol=0, atol=0)
+        bad = obs.clone()
+        bad[0, 0] = float("nan")
+        with pytest.raises(ValueError, match="NaN"):
+            policy.act(bad)
+        assert policy.act(bad, check_finite=False).shape == (5, ACT_DIM)
+        with pytest.raises(ValueError, match="expected"):
+            policy.act(obs[:, :-1], check_finite=False)
+
+
+def test_the_warp_backend_path_calls_policies_without_the_nan_check(trio) -> None:
+    from evaluation.policy import PolicyAdapter
+
+    actor = trio[0]
+    calls: list[dict] = []
+
+    class Recording:
+        def act(self, obs, check_finite=True):
+            calls.append({"check_finite": check_finite})
+            return actor.act(obs, check_finite=check_finite)
+
+    adapter = PolicyAdapter(Recording(), "rec")
+    obs = torch.from_numpy(observations(3)).float()
+    torch.testing.assert_close(adapter.act_torch(obs), actor.act(obs))
+    adapter.act_numpy(obs.numpy())
+    assert calls == [{"check_finite": False}, {"check_finite": True}]
+    plain = PolicyAdapter(lambda o: torch.zeros(o.shape[0], ACT_DIM), "plain")  # no such keyword: called as is
+    assert plain.act_torch(obs).shape == (3, ACT_DIM)

@@ -214,10 +214,12 @@ class _LearnerPolicy:
             elif isinstance(sub, gym.spaces.Box):
                 _check_dtype(_as_array(obs[key], f"observation leaf {name!r}"), sub.dtype, f"observation leaf {name!r}")
 
-    def _observations(self, obs: Any, batched: bool | None) -> tuple[torch.Tensor, bool, torch.device | None]:
+    def _observations(self, obs: Any, batched: bool | None,
+                      check_finite: bool = True) -> tuple[torch.Tensor, bool, torch.device | None]:
         """Checked flat float32 observations ``(B, obs_dim)`` on the networks' device.
 
         Returns the tensor, whether the input was a batch, and the input's torch device (``None`` for NumPy).
+        ``check_finite=False`` leaves out the NaN/inf check (for a CUDA tensor it waits for the GPU).
         """
         obs_dim = self.learner.obs_dim
         if isinstance(obs, Mapping):
@@ -254,10 +256,10 @@ class _LearnerPolicy:
             )
         if isinstance(flat, torch.Tensor):
             tensor = flat.detach().to(device=self.device, dtype=torch.float32)
-            finite = bool(torch.isfinite(tensor).all())
+            finite = not check_finite or bool(torch.isfinite(tensor).all())
         else:
             array = np.asarray(flat, dtype=np.float32)
-            finite = bool(np.isfinite(array).all())
+            finite = not check_finite or bool(np.isfinite(array).all())
             tensor = torch.from_numpy(array).to(self.device)
         if not finite:
             raise ValueError("observation contains NaN or infinite values (after conversion to float32)")
@@ -290,8 +292,8 @@ class _Policy(_LearnerPolicy):
             return self._actions.to_env_torch(normalised)
         return self._actions.to_env_numpy(normalised.cpu().numpy())
 
-    def _run(self, obs: Any, batched: bool | None) -> Array:
-        tensor, is_batch, in_device = self._observations(obs, batched)
+    def _run(self, obs: Any, batched: bool | None, check_finite: bool = True) -> Array:
+        tensor, is_batch, in_device = self._observations(obs, batched, check_finite)
         with torch.no_grad():
             actions = self._act(tensor, as_torch=in_device is not None)
         if isinstance(actions, torch.Tensor):
@@ -302,9 +304,14 @@ class _Policy(_LearnerPolicy):
         """The action for one observation (NumPy in, NumPy action of ``action_space.dtype`` out)."""
         return self._run(obs, batched=False)
 
-    def act(self, obs_batch: Any) -> Array:
-        """Actions ``(B, act_dim)`` for a batch; torch in gives float32 torch out on the input's device."""
-        return self._run(obs_batch, batched=True)
+    def act(self, obs_batch: Any, *, check_finite: bool = True) -> Array:
+        """Actions ``(B, act_dim)`` for a batch; torch in gives float32 torch out on the input's device.
+
+        Shape and dtype are always checked. ``check_finite=False`` skips the NaN/inf check of the observations,
+        which for a CUDA tensor makes the host wait for the GPU; the warp evaluation backend passes it, since it
+        only hands out finite observations (a world that goes non-finite is frozen at its last finite one).
+        """
+        return self._run(obs_batch, batched=True, check_finite=check_finite)
 
     def predict(
         self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
