@@ -66,9 +66,9 @@ class EnsembleMLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *lead, last = x.shape
         x = x.reshape(x.shape[0], -1, last)
-        for layer in self.layers[:-1]:
-            x = self.activation(layer(x))
-        x = self.layers[-1](x)
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):  # (slicing a ModuleList builds a new one at every call)
+            x = layer(x) if i == last else self.activation(layer(x))
         return x.reshape(*lead, x.shape[-1])
 
 
