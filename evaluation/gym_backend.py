@@ -26,7 +26,8 @@ _OVERFLOW_WARNINGS = np.array([int(w) for w in (mujoco.mjtWarning.mjWARN_CONTACT
 
 
 class EvalInfo(gym.Wrapper):
-    """Adds ``eval_success``, ``eval_nonfinite`` and ``eval_overflow`` to every step's ``info``.
+    """Replaces every step's ``info`` with what the evaluation reads: ``eval_success``, ``eval_nonfinite`` and
+    ``eval_overflow`` (the vector env merges every key of every sub-env's info in the main process, each step).
 
     ``eval_nonfinite``: MuJoCo C raised a bad qpos/qvel/qacc warning during the step (it then
     resets the state itself) or the observation/reward is not finite; ``eval_overflow``: the contact
@@ -43,13 +44,12 @@ class EvalInfo(gym.Wrapper):
         before = self.env.unwrapped.data.warning.number.copy()
         obs, reward, terminated, truncated, info = self.env.step(action)
         grown = self.env.unwrapped.data.warning.number - before
-        info = dict(info)
-        info["eval_success"] = bool(self._task.info_success(info))
-        info["eval_nonfinite"] = bool(
-            grown[_NONFINITE_WARNINGS].sum() > 0 or not _all_finite(obs) or not np.isfinite(reward)
-        )
-        info["eval_overflow"] = bool(grown[_OVERFLOW_WARNINGS].sum() > 0)
-        return obs, reward, terminated, truncated, info
+        return obs, reward, terminated, truncated, {
+            "eval_success": bool(self._task.info_success(info)),
+            "eval_nonfinite": bool(grown[_NONFINITE_WARNINGS].sum() > 0 or not _all_finite(obs)
+                                   or not np.isfinite(reward)),
+            "eval_overflow": bool(grown[_OVERFLOW_WARNINGS].sum() > 0),
+        }
 
 
 def _all_finite(obs: Any) -> bool:
