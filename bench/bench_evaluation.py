@@ -30,6 +30,7 @@ from evaluation import evaluate_many  # noqa: E402
 from evaluation.tasks import get_task, known_tasks  # noqa: E402
 
 DEFAULT_TASKS = ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"]
+LOCOMOTION = set(DEFAULT_TASKS)
 
 
 class LinearPolicy:
@@ -65,11 +66,30 @@ class BehaviourActorPolicy:
         return actor.mode(obs.to(torch.float32))
 
 
-def make_policies(kind: str, task, k: int) -> dict:
-    """``k`` policies of ``kind`` (``linear`` or ``sac``) for ``task``."""
+def shipped_policies(task) -> list:
+    """The parametric policies of the shipped registry for ``task``'s env: YOEO actors and BC (no dataset needed)."""
+    from yoeo_policies.registry import Registry, load_policy, shipped_registry_dir
+
+    entries = Registry(shipped_registry_dir(), read_only=True).entries(latest_only=True)
+    ids = sorted(str(e.id) for e in entries if e.task == task.env_id)
+    return [load_policy(i, kind="bc" if i.split("@")[0].endswith("-bc") else "actor") for i in ids]
+
+
+def make_policies(kind: str, task, k: int) -> tuple[dict, str]:
+    """``k`` policies for ``task`` and what they are: ``linear``, ``sac`` (the SAC behaviour actors of the
+    locomotion tasks), or ``trained`` (``sac`` for locomotion, the shipped registry's YOEO actors and BC policies
+    where it has some for the task, in turn, else ``linear``)."""
+    if kind == "trained":
+        if task.env_id in LOCOMOTION:
+            kind = "sac"
+        else:
+            shipped = shipped_policies(task)
+            if shipped:
+                return {f"p{j}": shipped[j % len(shipped)] for j in range(k)}, f"shipped ({len(shipped)})"
+            kind = "linear"
     if kind == "linear":
-        return {f"p{j}": LinearPolicy(task.obs_dim, task.act_dim, j) for j in range(k)}
-    return {f"p{j}": BehaviourActorPolicy(task.env_id, ("expert", "medium")[j % 2]) for j in range(k)}
+        return {f"p{j}": LinearPolicy(task.obs_dim, task.act_dim, j) for j in range(k)}, "linear"
+    return {f"p{j}": BehaviourActorPolicy(task.env_id, ("expert", "medium")[j % 2]) for j in range(k)}, "sac"
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -83,8 +103,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--backends", nargs="+", default=["warp", "gymnasium"], choices=["warp", "gymnasium"])
     parser.add_argument("--device", default=None, help="Warp device (default: CUDA if available, else cpu)")
     parser.add_argument("--num-envs", type=int, default=None, help="gymnasium sub-envs (default: CPU cores)")
-    parser.add_argument("--policies", default="linear", choices=["linear", "sac"],
-                        help="random linear policies, or the shipped SAC behaviour actors (locomotion only)")
+    parser.add_argument("--policies", default="linear", choices=["linear", "sac", "trained"],
+                        help="random linear policies; the shipped SAC behaviour actors (locomotion only); or trained "
+                             "ones for every task (SAC actors for locomotion, the shipped registry's YOEO actors and "
+                             "BC policies for door and kitchen, linear where there are none)")
     parser.add_argument("--step-graph", nargs="+", default=["auto"], choices=["auto", "off"],
                         help="warp rows with the env step captured as one CUDA graph (auto) and/or eager (off)")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
@@ -97,13 +119,14 @@ def main(argv: list[str] | None = None) -> None:
         if "warp" in args.backends:
             for mode in args.step_graph:
                 for k in args.packed:
-                    policies = make_policies(args.policies, task, k)
+                    policies, source = make_policies(args.policies, task, k)
                     results = evaluate_many(policies, task, episodes=args.episodes, backend="warp",
                                             device=args.device, max_episode_steps=args.max_steps, progress=False,
                                             step_graph=None if mode == "auto" else False)
                     captured = results[0].config.get("step_graph")
                     label = f"warp ({results[0].device}{', step graph' if captured else ''})"
                     row = _row(task.env_id, label, k, results)
+                    row["policy_source"] = source
                     worlds = k * args.episodes
                     if worlds not in physics.setdefault(task.env_id, {}):
                         physics[task.env_id][worlds] = physics_ms(task, worlds, args.device)
@@ -111,10 +134,10 @@ def main(argv: list[str] | None = None) -> None:
                     row["overhead_pct"] = 100.0 * (row["ms_per_batch_step"] / row["physics_ms"] - 1.0)
                     rows.append(row)
         if "gymnasium" in args.backends:
-            policies = make_policies(args.policies, task, 1)
+            policies, source = make_policies(args.policies, task, 1)
             results = evaluate_many(policies, task, episodes=args.episodes, backend="gymnasium",
                                     num_envs=args.num_envs, max_episode_steps=args.max_steps, progress=False)
-            rows.append(_row(task.env_id, f"gymnasium ({results[0].device})", 1, results))
+            rows.append({**_row(task.env_id, f"gymnasium ({results[0].device})", 1, results), "policy_source": source})
 
     print(_table(rows), flush=True)
 
@@ -161,9 +184,9 @@ def _row(task: str, backend: str, k: int, results: list) -> dict:
 
 
 def _table(rows: list[dict]) -> str:
-    header = ["task", "backend", "K", "episodes", "env steps", "init s", "run s", "run s / policy", "steps/s",
+    header = ["task", "policies", "backend", "K", "episodes", "env steps", "init s", "run s", "run s / policy", "steps/s",
               "ms / batch step", "physics ms", "overhead"]
-    body = [[r["task"], r["backend"], str(r["policies"]), str(r["episodes"]), str(r["env_steps"]),
+    body = [[r["task"], r.get("policy_source", "-"), r["backend"], str(r["policies"]), str(r["episodes"]), str(r["env_steps"]),
              f"{r['init_s']:.2f}", f"{r['run_s']:.2f}", f"{r['run_s'] / r['policies']:.2f}",
              f"{r['steps_per_s']:.0f}", f"{r['ms_per_batch_step']:.2f}",
              f"{r['physics_ms']:.2f}" if "physics_ms" in r else "-",
