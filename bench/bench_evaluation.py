@@ -109,6 +109,8 @@ def main(argv: list[str] | None = None) -> None:
                              "BC policies for door and kitchen, linear where there are none)")
     parser.add_argument("--step-graph", nargs="+", default=["auto"], choices=["auto", "off"],
                         help="warp rows with the env step captured as one CUDA graph (auto) and/or eager (off)")
+    parser.add_argument("--fuse", nargs="+", default=["off"], choices=["off", "on"],
+                        help="warp rows without and/or with the env step's torch work compiled (fuse_ops)")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
     args = parser.parse_args(argv)
 
@@ -117,14 +119,15 @@ def main(argv: list[str] | None = None) -> None:
     for name in args.tasks:
         task = get_task(name)
         if "warp" in args.backends:
-            for mode in args.step_graph:
+            for mode, fuse in [(m, f) for f in args.fuse for m in args.step_graph]:
                 for k in args.packed:
                     policies, source = make_policies(args.policies, task, k)
                     results = evaluate_many(policies, task, episodes=args.episodes, backend="warp",
                                             device=args.device, max_episode_steps=args.max_steps, progress=False,
-                                            step_graph=None if mode == "auto" else False)
+                                            step_graph=None if mode == "auto" else False, fuse_ops=fuse == "on")
                     captured = results[0].config.get("step_graph")
-                    label = f"warp ({results[0].device}{', step graph' if captured else ''})"
+                    label = (f"warp ({results[0].device}{', step graph' if captured else ''}"
+                             f"{', fused' if fuse == 'on' else ''})")
                     row = _row(task.env_id, label, k, results)
                     row["policy_source"] = source
                     worlds = k * args.episodes

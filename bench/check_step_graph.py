@@ -54,11 +54,11 @@ def _diff(a: dict, b: dict) -> float:
     return max((a[k] - b[k]).abs().max().item() if a[k].numel() else 0.0 for k in a)
 
 
-def compare(task_name: str, worlds: int, steps: int) -> dict:
+def compare(task_name: str, worlds: int, steps: int, fuse_ops: bool = False) -> dict:
     """From the same state at every step: eager vs eager (the float32 noise floor of MuJoCo Warp's atomics)
     and eager vs the captured step. Frozen worlds from step 40, a partial reset at step 80."""
     task = get_task(task_name)
-    env = WarpBatchEnv(task, worlds, step_graph=True, dict_observations=task.has_dict_observation)
+    env = WarpBatchEnv(task, worlds, step_graph=True, fuse_ops=fuse_ops, dict_observations=task.has_dict_observation)
     gen = torch.Generator(device="cuda").manual_seed(0)
     active = torch.ones(worlds, dtype=torch.bool, device="cuda")
     env.reset(seeds=0)
@@ -88,9 +88,9 @@ def compare(task_name: str, worlds: int, steps: int) -> dict:
             "eager_vs_eager": noise, "eager_vs_captured": graph, "frozen_worlds_moved": frozen_changed}
 
 
-def time_step(task_name: str, worlds: int, steps: int, step_graph: bool) -> tuple[float, bool]:
+def time_step(task_name: str, worlds: int, steps: int, step_graph: bool, fuse_ops: bool = False) -> tuple[float, bool]:
     task = get_task(task_name)
-    env = WarpBatchEnv(task, worlds, step_graph=step_graph)
+    env = WarpBatchEnv(task, worlds, step_graph=step_graph, fuse_ops=fuse_ops)
     env.reset(seeds=0)
     action = torch.zeros(worlds, task.act_dim, device=env.device)
     for _ in range(5):
@@ -109,13 +109,16 @@ def main() -> None:
     parser.add_argument("--worlds", type=int, default=100)
     parser.add_argument("--steps", type=int, default=120)
     parser.add_argument("--timed-steps", type=int, default=200)
+    parser.add_argument("--fuse", action="store_true",
+                        help="check the captured step of an env whose torch work is compiled (fuse_ops), and time it "
+                             "against the unfused eager step")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     rows = []
     for name in args.tasks:
-        row = compare(name, args.worlds, args.steps)
+        row = compare(name, args.worlds, args.steps, args.fuse)
         row["eager_ms"], _ = time_step(name, args.worlds, args.timed_steps, False)
-        row["graph_ms"], row["timed_captured"] = time_step(name, args.worlds, args.timed_steps, True)
+        row["graph_ms"], row["timed_captured"] = time_step(name, args.worlds, args.timed_steps, True, args.fuse)
         rows.append(row)
         print(json.dumps(row), flush=True)
     print(f"\nCaptured env step vs eager, {args.worlds} worlds, {torch.cuda.get_device_name()}\n")

@@ -131,6 +131,7 @@ def evaluate_many(
     vectorization: str = "async",
     graph: bool | None = None,
     step_graph: bool | None = None,
+    fuse_ops: bool = False,
     warp_sizes: WarpSizes | None = None,
     on_progress: Callable[[list[int]], None] | None = None,
 ) -> list[EvaluationResult]:
@@ -165,6 +166,8 @@ def evaluate_many(
         step_graph: warp backend on CUDA: capture the whole env step (physics, rewards, observations,
             freezing) as one torch CUDA graph (default: on CUDA; falls back to eager launches, with the
             reason in the result's config, where a task's step cannot be captured).
+        fuse_ops: warp backend: compile the torch work of each env step with ``torch.compile`` (fewer, fused
+            kernels; see :class:`evaluation.warp_env.WarpBatchEnv`). Off by default.
         warp_sizes: warp backend: contact/constraint buffer sizes (default: the task's).
         on_progress: called after every env step with the number of finished episodes of each
             policy (a list, in order); an exception it raises stops the evaluation and propagates
@@ -208,7 +211,8 @@ def evaluate_many(
             probe(adapter, task, episodes, torch_device)
         records, timing, config = run_warp(
             task, adapters, episodes, seed, device=device, max_episode_steps=max_episode_steps,
-            graph=graph, step_graph=step_graph, sizes=warp_sizes, references=horizon_refs, progress=progress,
+            graph=graph, step_graph=step_graph, fuse_ops=fuse_ops, sizes=warp_sizes, references=horizon_refs,
+            progress=progress,
             on_progress=on_progress,
         )
         where = device

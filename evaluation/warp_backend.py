@@ -40,6 +40,7 @@ class WarpRollout:
         sizes: WarpSizes | None = None,
         references: Sequence[ReferenceScore] = (),
         step_graph: bool | None = None,
+        fuse_ops: bool = False,
     ) -> None:
         self.task = task
         self.policies = list(policies)
@@ -47,7 +48,7 @@ class WarpRollout:
         self.references = [ref for ref in references if ref.episode_steps]
         self.env = WarpBatchEnv(task, len(self.policies) * self.episodes, device=device, graph=graph,
                                 sizes=sizes, max_episode_steps=max_episode_steps, step_graph=step_graph,
-                                dict_observations=any(p.reads_dict for p in self.policies))
+                                fuse_ops=fuse_ops, dict_observations=any(p.reads_dict for p in self.policies))
         self.seed = 0
         self._first_obs: torch.Tensor | None = None
 
@@ -186,11 +187,13 @@ def run_warp(
     references: Sequence[ReferenceScore] = (),
     progress: bool = True,
     step_graph: bool | None = None,
+    fuse_ops: bool = False,
     on_progress: Callable[[list[int]], None] | None = None,
 ) -> tuple[list[list[EpisodeRecord]], dict[str, float], dict[str, object]]:
     """Evaluate the policies on one Warp batch: (records per policy, timing, config)."""
     rollout = WarpRollout(task, policies, episodes, device=device, max_episode_steps=max_episode_steps,
-                          graph=graph, sizes=sizes, references=references, step_graph=step_graph)
+                          graph=graph, sizes=sizes, references=references, step_graph=step_graph,
+                          fuse_ops=fuse_ops)
     start = time.perf_counter()
     rollout.reset(seed)
     records = rollout.run(progress=progress, on_progress=on_progress)
@@ -198,6 +201,6 @@ def run_warp(
     timing = {"init_s": rollout.init_seconds, "run_s": run_s, "total_s": rollout.init_seconds + run_s}
     env = rollout.env
     config = {"worlds": env.nworld, "graph": env.uses_graph, "step_graph": env.uses_step_graph,
-              "step_graph_error": env.step_graph_error, "frame_skip": env.frame_skip,
+              "step_graph_error": env.step_graph_error, "fuse_ops": env.fuses_ops, "frame_skip": env.frame_skip,
               "nconmax": env.sizes.nconmax, "njmax": env.sizes.njmax}
     return records, timing, config

@@ -106,6 +106,11 @@ class WarpBatchEnv:
             (``None``: on CUDA with a physics graph). A step that cannot be captured falls back to
             eager launches; :attr:`step_graph_error` says why. With a step graph the tensors of a
             :class:`StepOutput` are buffers that the next step overwrites: copy what you keep.
+        fuse_ops: compile the torch work around the physics (action mapping, reward, termination,
+            observation, non-finite checks, freezing) with ``torch.compile``, which fuses its ~100 small
+            ops into a few kernels; the first step compiles (seconds per task and world count). Off by
+            default until measured on a GPU (``bench/check_step_graph.py --fuse``); the results agree with
+            the unfused step to float rounding, not bit for bit.
     """
 
     def __init__(
@@ -119,6 +124,7 @@ class WarpBatchEnv:
         max_episode_steps: int | None = None,
         dict_observations: bool = False,
         step_graph: bool | None = None,
+        fuse_ops: bool = False,
     ) -> None:
         if nworld < 1:
             raise ValueError(f"nworld must be >= 1, got {nworld}")
@@ -181,6 +187,9 @@ class WarpBatchEnv:
         self._step_inputs: tuple[torch.Tensor, torch.Tensor] | None = None
         self._step_output: StepOutput | None = None
         self._eager_steps = 0
+        self.fuses_ops = bool(fuse_ops)
+        self._pre_physics_fn = torch.compile(self._pre_physics, dynamic=False) if fuse_ops else self._pre_physics
+        self._post_physics_fn = torch.compile(self._post_physics, dynamic=False) if fuse_ops else self._post_physics
         self.step_graph_error: str | None = None
         """Why the env step could not be captured (``None``: captured, or not tried)."""
         self.init_seconds = time.perf_counter() - t_start
@@ -381,13 +390,31 @@ class WarpBatchEnv:
 
     def _step_body(self, action: torch.Tensor, active: torch.Tensor, physics: Callable[[], None]) -> StepOutput:
         """One env step as a fixed sequence of device ops (no host reads), updating the env in place."""
+        saved, before = self._pre_physics_fn(action)
+        physics()
+        observed, reward, terminated, truncated, success, nonfinite, overflow = self._post_physics_fn(
+            action, active, saved, before)
+        # Frozen and non-finite worlds were restored, so their Dict entries stay as they were.
+        self._update_obs_dict(observed)
+        return StepOutput(obs=observed, reward=reward, terminated=terminated, truncated=truncated, success=success,
+                          nonfinite=nonfinite, overflow=overflow, obs_dict=self.obs_dict)
+
+    def _pre_physics(self, action: torch.Tensor) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """Save the state the step may have to restore, map the action to ``ctrl``, note what the reward needs."""
         task, sim = self.task, self.sim
         saved = {name: view.clone() for name, view in self._state_views.items()}
         sim.ctrl.copy_(task.action_to_ctrl(action, sim, self.state, self.t))
         before = task.before_step(sim, self.state)
         self._overflow.zero_()
-        physics()
+        return saved, before
 
+    def _post_physics(self, action: torch.Tensor, active: torch.Tensor, saved: dict[str, torch.Tensor],
+                      before: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        """Reward, termination and observation; frozen and non-finite worlds put back; the env updated in place.
+
+        Returns ``(observation copy, reward, terminated, truncated, success, nonfinite, overflow)``.
+        """
+        task, sim = self.task, self.sim
         t_next = self.t + active.to(torch.int64)
         tr = task.transition(sim, action, before, self.state, t_next)
         obs = task.observation(sim, tr.state, t_next).to(torch.float32)
@@ -405,19 +432,9 @@ class WarpBatchEnv:
         self.obs.copy_(torch.where((active & ~nonfinite)[:, None], obs, self.obs))
         self.t.copy_(t_next)
         # A copy, so that observations handed out are not changed by later steps (eager steps).
-        observed = self.obs.clone()
-        # Frozen and non-finite worlds were restored above, so their Dict entries stay as they were.
-        self._update_obs_dict(observed)
-        return StepOutput(
-            obs=observed,
-            reward=torch.where(active, reward, torch.zeros_like(reward)),
-            terminated=tr.terminated & active,
-            truncated=(t_next >= self.max_episode_steps) & active,
-            success=tr.success & active,
-            nonfinite=nonfinite,
-            overflow=torch.where(active, self._overflow, torch.zeros_like(self._overflow)),
-            obs_dict=self.obs_dict,
-        )
+        return (self.obs.clone(), torch.where(active, reward, torch.zeros_like(reward)), tr.terminated & active,
+                (t_next >= self.max_episode_steps) & active, tr.success & active, nonfinite,
+                torch.where(active, self._overflow, torch.zeros_like(self._overflow)))
 
     def capacity_overflow(self, bits: torch.Tensor) -> torch.Tensor:
         """True where ``bits`` has a buffer-capacity overflow (constraints or contacts dropped);

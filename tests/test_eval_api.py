@@ -258,3 +258,12 @@ def test_gymnasium_eval_info_flags_mujoco_warnings_raised_during_the_step() -> N
     full.reset(seed=0)
     info = full.step(action)[4]
     assert info["eval_overflow"] and not info["eval_nonfinite"]
+
+
+def test_fused_env_steps_give_the_same_episodes() -> None:
+    plain = evaluate(hopper_policy(), "hopper", episodes=3, backend="warp", max_episode_steps=30, **FAST)
+    fused = evaluate(hopper_policy(), "hopper", episodes=3, backend="warp", max_episode_steps=30, fuse_ops=True, **FAST)
+    assert fused.config["fuse_ops"] and not plain.config["fuse_ops"]
+    assert [r.length for r in fused.records] == [r.length for r in plain.records]
+    np.testing.assert_allclose([r.episode_return for r in fused.records],
+                               [r.episode_return for r in plain.records], rtol=1e-5)

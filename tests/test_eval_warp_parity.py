@@ -121,3 +121,27 @@ def test_step_outputs_are_not_changed_by_later_steps_and_resets_keep_the_state_t
 def test_step_graph_needs_cuda() -> None:
     with pytest.raises(ValueError, match="step_graph=True needs a CUDA device"):
         WarpBatchEnv(get_task("HalfCheetah-v5"), 2, device="cpu", step_graph=True)
+
+
+@pytest.mark.parametrize("task_id", ["HalfCheetah-v5", "Hopper-v5"])
+def test_fused_step_agrees_with_the_unfused_one(task_id: str) -> None:
+    """``fuse_ops`` compiles the torch work around the physics: same observations, rewards and flags (to float
+    rounding), frozen worlds frozen, resets between steps honoured."""
+    task = get_task(task_id)
+    plain, fused = (WarpBatchEnv(task, 4, device="cpu", fuse_ops=f) for f in (False, True))
+    assert fused.fuses_ops and not plain.fuses_ops
+    for env in (plain, fused):
+        env.reset(seeds=0)
+    gen = torch.Generator().manual_seed(0)
+    active = torch.ones(4, dtype=torch.bool)
+    for step in range(16):
+        if step == 5:
+            active[::3] = False
+        if step == 10:
+            for env in (plain, fused):
+                env.reset(seeds=40, mask=np.array([False, True, False, True]))
+        action = torch.rand(4, task.act_dim, generator=gen) * 2 - 1
+        a, b = plain.step(action, active), fused.step(action, active)
+        for name in ("obs", "reward", "terminated", "truncated", "nonfinite", "overflow"):
+            torch.testing.assert_close(getattr(b, name), getattr(a, name), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(fused.sim.qpos, plain.sim.qpos, rtol=1e-6, atol=1e-6)
