@@ -653,6 +653,9 @@ def test_prune_keeps_the_newest_revisions_and_never_reuses_names(checkpoint: Pat
     (isolated / "yoeo" / "p" / "latest").write_text("r3\n")
     assert registry.prune(["yoeo/p"]) == [] and registry.revisions("yoeo/p") == ["r3", "r4"]
     assert not [p for p in (isolated / "yoeo" / "p").iterdir() if p.name.endswith(".tmp")]
+    # an explicitly named newest revision: the highest rN stays, so the next automatic name is still new
+    registry.publish(checkpoint, "yoeo/q", revision="v2")
+    assert registry.prune(["yoeo/q"]) == [] and registry.publish(checkpoint, "yoeo/q").revision == "r2"
 
 
 def test_prune_refuses_bad_input_and_read_only_registries(checkpoint: Path, isolated: Path) -> None:

@@ -669,8 +669,8 @@ class Registry:
         """Remove all but the ``keep`` newest revisions of each policy (of ``policy_ids``, default all).
 
         For a registry that ships in a package, where a superseded revision (the same checkpoint re-scored, an
-        older training run) only takes space. The revision the ``latest`` pointer names is always kept, and
-        revision names are never reused: the next publish still numbers after the removed ones' successors.
+        older training run) only takes space. The revision the ``latest`` pointer names is always kept, and so is
+        the highest-numbered ``rN``, so that automatic revision names are never reused.
         Each revision goes under the policy's lock, renamed away first, so a reader sees it whole or not at all.
 
         Returns:
@@ -697,7 +697,9 @@ class Registry:
             with _exclusive(policy_dir / ".lock") if not dry_run else contextlib.nullcontext(True):
                 revisions = self.revisions(pid)
                 latest = self.latest_revision(pid)
-                stale = [name for name in revisions[:-keep] if name != latest]
+                numbered = [(int(m.group(1)), name) for name in revisions if (m := _AUTO_REVISION.fullmatch(name))]
+                highest = max(numbered)[1] if numbered else None
+                stale = [name for name in revisions[:-keep] if name not in (latest, highest)]
                 for name in stale:
                     removed.append(str(pid.with_revision(name)))
                     if dry_run:
