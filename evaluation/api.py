@@ -166,8 +166,9 @@ def evaluate_many(
         step_graph: warp backend on CUDA: capture the whole env step (physics, rewards, observations,
             freezing) as one torch CUDA graph (default: on CUDA; falls back to eager launches, with the
             reason in the result's config, where a task's step cannot be captured).
-        fuse_ops: warp backend: compile the torch work of each env step with ``torch.compile`` (fewer, fused
-            kernels; see :class:`evaluation.warp_env.WarpBatchEnv`). Off by default.
+        fuse_ops: warp backend: compile the torch work of each env step and the rollout's per-step bookkeeping
+            with ``torch.compile`` (fewer, fused kernels; see :class:`evaluation.warp_env.WarpBatchEnv`). Off by
+            default.
         warp_sizes: warp backend: contact/constraint buffer sizes (default: the task's).
         on_progress: called after every env step with the number of finished episodes of each
             policy (a list, in order); an exception it raises stops the evaluation and propagates

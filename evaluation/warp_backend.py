@@ -51,6 +51,10 @@ class WarpRollout:
                                 fuse_ops=fuse_ops, dict_observations=any(p.reads_dict for p in self.policies))
         self.seed = 0
         self._first_obs: torch.Tensor | None = None
+        self._tally = _Tally(self.env.nworld, self.env.device, [ref.episode_steps for ref in self.references],
+                             [ref.name for ref in self.references])
+        self._screen = torch.compile(self._tally.screen, dynamic=False) if fuse_ops else self._tally.screen
+        self._accumulate = torch.compile(self._tally.add, dynamic=False) if fuse_ops else self._tally.add
 
     @property
     def init_seconds(self) -> float:
@@ -80,17 +84,10 @@ class WarpRollout:
         ``on_progress(done_per_policy)`` is called every ``_SYNC_EVERY`` steps and once at the end.
         """
         env, task, n = self.env, self.task, self.episodes
-        dev, w = env.device, env.nworld
-        done = torch.zeros(w, dtype=torch.bool, device=dev)
-        returns = torch.zeros(w, dtype=torch.float64, device=dev)
-        horizon = {ref.name: torch.zeros(w, dtype=torch.float64, device=dev) for ref in self.references}
-        length = torch.zeros(w, dtype=torch.int64, device=dev)
-        success_steps = torch.zeros(w, dtype=torch.int64, device=dev)
-        terminated = torch.zeros(w, dtype=torch.bool, device=dev)
-        truncated = torch.zeros(w, dtype=torch.bool, device=dev)
-        nonfinite = torch.zeros(w, dtype=torch.bool, device=dev)
-        overflow = torch.zeros(w, dtype=torch.int32, device=dev)
-        actions = torch.zeros(w, task.act_dim, dtype=torch.float32, device=dev)
+        w = env.nworld
+        tally = self._tally
+        tally.clear()
+        actions = torch.zeros(w, task.act_dim, dtype=torch.float32, device=env.device)
         if self._first_obs is None:
             raise RuntimeError("call reset(seed) before run()")
         obs, obs_dict = self._first_obs, env.obs_dict
@@ -100,14 +97,13 @@ class WarpRollout:
         # The host reads device state only every _SYNC_EVERY steps (end of the batch, bad actions,
         # progress), so that queuing step t+1 overlaps the GPU's work on step t. Worlds whose policy
         # returned NaN/inf are not simulated with it: they are frozen and reported at the next sync.
-        bad_step = torch.full((w,), -1, dtype=torch.int64, device=dev)
         step, n_active = 0, w
         while True:
-            active = ~done
             if step % _SYNC_EVERY == 0:
-                counts = torch.cat([active.view(-1, n).sum(dim=1), (bad_step >= 0).sum().view(1)]).tolist()
+                active_now = ~tally.done
+                counts = torch.cat([active_now.view(-1, n).sum(dim=1), (tally.bad_step >= 0).sum().view(1)]).tolist()
                 if counts[-1]:
-                    raise self._bad_action_error(bad_step)
+                    raise self._bad_action_error(tally.bad_step)
                 n_active = sum(counts[:-1])
                 if on_progress is not None:
                     on_progress([n - int(a) for a in counts[:-1]])
@@ -119,23 +115,10 @@ class WarpRollout:
                                          else obs[rows])
                 check_action_shape(chunk, n, task.act_dim, policy.name, task)
                 actions[k * n:(k + 1) * n] = chunk
-            bad = active & ~torch.isfinite(actions).all(dim=1)
-            bad_step = torch.where(bad & (bad_step < 0), step, bad_step)
-            active &= ~bad
-            done |= bad
-
+            active = self._screen(actions)
             out = env.step(actions, active)
-            reward = torch.where(out.nonfinite, 0.0, out.reward.to(torch.float64))
-            returns += reward
-            for ref in self.references:
-                horizon[ref.name] += torch.where(env.t <= ref.episode_steps, reward, 0.0)
-            length += active
-            success_steps += out.success
-            terminated |= out.terminated & ~out.nonfinite
-            truncated |= out.truncated & ~out.nonfinite
-            nonfinite |= out.nonfinite
-            overflow |= out.overflow
-            done |= out.terminated | out.truncated | out.nonfinite
+            self._accumulate(out.reward, out.terminated, out.truncated, out.success, out.nonfinite, out.overflow,
+                             active, env.t)
             obs, obs_dict = out.obs, out.obs_dict
             if env.uses_step_graph:  # the captured step's outputs are overwritten by the next step
                 obs = obs.clone()
@@ -146,6 +129,9 @@ class WarpRollout:
         bar.close()
         env.synchronize()
 
+        returns, length, success_steps = tally.returns, tally.length, tally.success_steps
+        terminated, truncated, nonfinite, overflow = tally.terminated, tally.truncated, tally.nonfinite, tally.overflow
+        horizon = tally.horizon
         host = {name: t.cpu().numpy() for name, t in (
             ("returns", returns), ("length", length), ("success_steps", success_steps),
             ("terminated", terminated), ("truncated", truncated), ("nonfinite", nonfinite),
@@ -173,6 +159,55 @@ class WarpRollout:
                 ))
             per_policy.append(records)
         return per_policy
+
+
+class _Tally:
+    """The running per-world sums of a batch of episodes, updated in place by two fixed sequences of device ops
+    (compiled together with the env step under ``fuse_ops``)."""
+
+    def __init__(self, nworld: int, device: torch.device, horizon_steps: Sequence[int],
+                 horizon_names: Sequence[str]) -> None:
+        def zeros(dtype: torch.dtype) -> torch.Tensor:
+            return torch.zeros(nworld, dtype=dtype, device=device)
+
+        self.done, self.terminated, self.truncated, self.nonfinite = (zeros(torch.bool) for _ in range(4))
+        self.returns = zeros(torch.float64)
+        self.length, self.success_steps = zeros(torch.int64), zeros(torch.int64)
+        self.overflow = zeros(torch.int32)
+        self.bad_step = zeros(torch.int64)
+        self.step = torch.zeros((), dtype=torch.int64, device=device)
+        self.horizon_steps = list(horizon_steps)
+        self.horizon = {name: zeros(torch.float64) for name in horizon_names}
+
+    def clear(self) -> None:
+        for t in (self.done, self.terminated, self.truncated, self.nonfinite, self.returns, self.length,
+                  self.success_steps, self.overflow, self.step, *self.horizon.values()):
+            t.zero_()
+        self.bad_step.fill_(-1)
+
+    def screen(self, actions: torch.Tensor) -> torch.Tensor:
+        """The worlds to step: not done, and given finite actions (the others are frozen, the first bad step
+        of each recorded)."""
+        bad = ~self.done & ~torch.isfinite(actions).all(dim=1)
+        self.bad_step.copy_(torch.where(bad & (self.bad_step < 0), self.step, self.bad_step))
+        self.done.logical_or_(bad)
+        return ~self.done
+
+    def add(self, reward: torch.Tensor, terminated: torch.Tensor, truncated: torch.Tensor, success: torch.Tensor,
+            nonfinite: torch.Tensor, overflow: torch.Tensor, active: torch.Tensor, t: torch.Tensor) -> None:
+        """Add one env step's outcome of the ``active`` worlds (``t``: their step counters after it)."""
+        reward = torch.where(nonfinite, 0.0, reward.to(torch.float64))
+        self.returns.add_(reward)
+        for steps, total in zip(self.horizon_steps, self.horizon.values()):
+            total.add_(torch.where(t <= steps, reward, 0.0))
+        self.length.add_(active)
+        self.success_steps.add_(success)
+        self.terminated.logical_or_(terminated & ~nonfinite)
+        self.truncated.logical_or_(truncated & ~nonfinite)
+        self.nonfinite.logical_or_(nonfinite)
+        self.overflow.bitwise_or_(overflow)
+        self.done.logical_or_(terminated | truncated | nonfinite)
+        self.step.add_(1)
 
 
 def run_warp(

@@ -90,12 +90,13 @@ def test_plain_callable_numpy_policy_and_dataset_reference() -> None:
     assert scores["dataset:toy"]["mean"] == pytest.approx(100 * (result.summary["return"]["mean"] + 10) / 20)
 
 
-def test_horizon_reference_scores_the_first_steps_only() -> None:
+@pytest.mark.parametrize("fuse_ops", [False, True])
+def test_horizon_reference_scores_the_first_steps_only(fuse_ops: bool) -> None:
     """A reference measured with shorter episodes (like D4RL's 100-step pen) scores the prefix return."""
     policy = LinearPolicy(17, 6)
     short = ReferenceScore("h25", 0.0, 100.0, "test", episode_steps=25)
     full = evaluate(policy, "halfcheetah", episodes=2, backend="warp", max_episode_steps=40,
-                    references=[short], **FAST)
+                    references=[short], fuse_ops=fuse_ops, **FAST)
     prefix = evaluate(policy, "halfcheetah", episodes=2, backend="warp", max_episode_steps=25, **FAST)
     for long_rec, short_rec in zip(full.records, prefix.records):
         assert long_rec.length == 40
@@ -132,7 +133,8 @@ def test_bad_input_is_refused_before_simulation(monkeypatch: pytest.MonkeyPatch)
         evaluate(object(), "hopper", **FAST)
 
 
-def test_nan_actions_mid_episode_are_refused_before_that_step() -> None:
+@pytest.mark.parametrize("fuse_ops", [False, True])
+def test_nan_actions_mid_episode_are_refused_before_that_step(fuse_ops: bool) -> None:
     calls = {"n": 0}
     policy = hopper_policy()
 
@@ -144,7 +146,7 @@ def test_nan_actions_mid_episode_are_refused_before_that_step() -> None:
         return actions
 
     with pytest.raises(InvalidActionError, match=r"at step 3 for episode\(s\) 1;"):
-        evaluate(late_nan, "hopper", episodes=3, backend="warp", **FAST)
+        evaluate(late_nan, "hopper", episodes=3, backend="warp", fuse_ops=fuse_ops, **FAST)
 
 
 def test_nonfinite_world_is_flagged_and_the_others_finish() -> None:
