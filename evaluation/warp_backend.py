@@ -13,7 +13,7 @@ from evaluation.policy import PolicyAdapter, check_action_shape, map_observation
 from evaluation.reference import ReferenceScore
 from evaluation.results import EpisodeRecord
 from evaluation.tasks.base import Task, WarpSizes
-from evaluation.warp_env import WarpBatchEnv, overflow_names
+from evaluation.warp_env import WarpBatchEnv, compiled_if, overflow_names
 
 
 _SYNC_EVERY = 8
@@ -53,8 +53,8 @@ class WarpRollout:
         self._first_obs: torch.Tensor | None = None
         self._tally = _Tally(self.env.nworld, self.env.device, [ref.episode_steps for ref in self.references],
                              [ref.name for ref in self.references])
-        self._screen = torch.compile(self._tally.screen, dynamic=False) if fuse_ops else self._tally.screen
-        self._accumulate = torch.compile(self._tally.add, dynamic=False) if fuse_ops else self._tally.add
+        self._screen = compiled_if(fuse_ops, self._tally.screen)
+        self._accumulate = compiled_if(fuse_ops, self._tally.add)
 
     @property
     def init_seconds(self) -> float:
@@ -129,15 +129,10 @@ class WarpRollout:
         bar.close()
         env.synchronize()
 
-        returns, length, success_steps = tally.returns, tally.length, tally.success_steps
-        terminated, truncated, nonfinite, overflow = tally.terminated, tally.truncated, tally.nonfinite, tally.overflow
-        horizon = tally.horizon
-        host = {name: t.cpu().numpy() for name, t in (
-            ("returns", returns), ("length", length), ("success_steps", success_steps),
-            ("terminated", terminated), ("truncated", truncated), ("nonfinite", nonfinite),
-            ("overflow", overflow))}  # fmt: skip
-        capacity = env.capacity_overflow(overflow).cpu().numpy()
-        horizon_host = {name: t.cpu().numpy() for name, t in horizon.items()}
+        host = {name: getattr(tally, name).cpu().numpy() for name in (
+            "returns", "length", "success_steps", "terminated", "truncated", "nonfinite", "overflow")}
+        capacity = env.capacity_overflow(tally.overflow).cpu().numpy()
+        horizon_host = {name: t.cpu().numpy() for name, t in tally.horizon.items()}
         per_policy = []
         for k in range(len(self.policies)):
             records = []

@@ -186,10 +186,10 @@ class WarpBatchEnv:
         self._step_graph: torch.cuda.CUDAGraph | None = None
         self._step_inputs: tuple[torch.Tensor, torch.Tensor] | None = None
         self._step_output: StepOutput | None = None
-        self._eager_steps = 0
+        self._stepped = False  # the step graph is captured from the second step on (the first warms up)
         self.fuses_ops = bool(fuse_ops)
-        self._pre_physics_fn = torch.compile(self._pre_physics, dynamic=False) if fuse_ops else self._pre_physics
-        self._post_physics_fn = torch.compile(self._post_physics, dynamic=False) if fuse_ops else self._post_physics
+        self._pre_physics_fn = compiled_if(fuse_ops, self._pre_physics)
+        self._post_physics_fn = compiled_if(fuse_ops, self._post_physics)
         self.step_graph_error: str | None = None
         """Why the env step could not be captured (``None``: captured, or not tried)."""
         self.init_seconds = time.perf_counter() - t_start
@@ -355,7 +355,7 @@ class WarpBatchEnv:
         with self._scope():
             action = action.to(device=self.device, dtype=torch.float32)
             active = self._all_active if active is None else active.to(device=self.device, dtype=torch.bool)
-            if self._want_step_graph and self._step_graph is None and self._eager_steps >= 1:
+            if self._want_step_graph and self._step_graph is None and self._stepped:
                 self._capture_step(action, active)
             if self._step_graph is not None:
                 assert self._step_inputs is not None and self._step_output is not None
@@ -364,7 +364,7 @@ class WarpBatchEnv:
                 self._step_graph.replay()
                 self.obs_dict = self._step_output.obs_dict
                 return self._step_output
-            self._eager_steps += 1
+            self._stepped = True
             return self._step_body(action, active, self._physics)
 
     def _capture_step(self, action: torch.Tensor, active: torch.Tensor) -> None:
@@ -440,6 +440,11 @@ class WarpBatchEnv:
         """True where ``bits`` has a buffer-capacity overflow (constraints or contacts dropped);
         solver iteration limits are not counted (MuJoCo C hits them silently too)."""
         return (bits & self._capacity_mask) != 0
+
+
+def compiled_if(enabled: bool, fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn`` compiled with ``torch.compile`` (fixed shapes) when ``enabled``, else ``fn`` itself."""
+    return torch.compile(fn, dynamic=False) if enabled else fn
 
 
 def _where(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
