@@ -36,7 +36,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Iterator, Mapping, Sequence
 
 from .._io import atomic_write_json, atomic_write_text, fsync_dir, sha256_file
 from ..bc import load_bc_checkpoint
@@ -697,8 +697,8 @@ class Registry:
             with _exclusive(policy_dir / ".lock") if not dry_run else contextlib.nullcontext(True):
                 revisions = self.revisions(pid)
                 latest = self.latest_revision(pid)
-                numbered = [(int(m.group(1)), name) for name in revisions if (m := _AUTO_REVISION.fullmatch(name))]
-                highest = max(numbered)[1] if numbered else None
+                top = _highest_auto_number(revisions)
+                highest = f"r{top}" if top else None
                 stale = [name for name in revisions[:-keep] if name not in (latest, highest)]
                 for name in stale:
                     removed.append(str(pid.with_revision(name)))
@@ -712,9 +712,12 @@ class Registry:
 
     @staticmethod
     def _next_revision(policy_dir: Path) -> str:
-        numbers = [int(m.group(1)) for child in policy_dir.iterdir()
-                   if (m := _AUTO_REVISION.fullmatch(child.name))]
-        return f"r{max(numbers, default=0) + 1}"
+        return f"r{_highest_auto_number(child.name for child in policy_dir.iterdir()) + 1}"
+
+
+def _highest_auto_number(names: Iterable[str]) -> int:
+    """The largest ``N`` of the automatic revision names ``rN`` among ``names`` (0 when there is none)."""
+    return max((int(m.group(1)) for name in names if (m := _AUTO_REVISION.fullmatch(name))), default=0)
 
 
 def _revision_sort_key(name: str) -> tuple[int, int, str]:
