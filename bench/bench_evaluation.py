@@ -36,6 +36,8 @@ LOCOMOTION = set(DEFAULT_TASKS)
 class LinearPolicy:
     """``tanh(obs @ W)`` with a fixed random ``W``; answers in the kind it is asked in."""
 
+    cuda_graph_safe = True  # device ops only once W is on the device
+
     def __init__(self, obs_dim: int, act_dim: int, seed: int) -> None:
         gen = torch.Generator().manual_seed(seed)
         self.weight = 0.3 * torch.randn(obs_dim, act_dim, generator=gen)
@@ -44,12 +46,15 @@ class LinearPolicy:
     def act(self, obs: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
         if isinstance(obs, np.ndarray):
             return np.tanh(obs.astype(np.float32) @ self.weight.numpy())
-        weight = self._on.setdefault(obs.device, self.weight.to(obs.device))
-        return torch.tanh(obs.to(torch.float32) @ weight)
+        if obs.device not in self._on:
+            self._on[obs.device] = self.weight.to(obs.device)
+        return torch.tanh(obs.to(torch.float32) @ self._on[obs.device])
 
 
 class BehaviourActorPolicy:
     """A shipped SAC behaviour actor's mean action (``tanh`` of the Gaussian's mean), on the device it is asked on."""
+
+    cuda_graph_safe = True
 
     def __init__(self, env_id: str, role: str) -> None:
         from yoeo_policies.generation.locomotion import SHIPPED_BEHAVIOUR_DIR
@@ -62,28 +67,31 @@ class BehaviourActorPolicy:
     def act(self, obs: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
         if isinstance(obs, np.ndarray):
             return self.actor.mode(torch.as_tensor(obs, dtype=torch.float32)).numpy()
-        actor = self._on.setdefault(obs.device, self.actor.to(obs.device))
-        return actor.mode(obs.to(torch.float32))
+        if obs.device not in self._on:
+            self._on[obs.device] = self.actor.to(obs.device)
+        return self._on[obs.device].mode(obs.to(torch.float32))
 
 
-def shipped_policies(task) -> list:
-    """The parametric policies of the shipped registry for ``task``'s env: YOEO actors and BC (no dataset needed)."""
+def shipped_policies(task, device: str) -> list:
+    """The parametric policies of the shipped registry for ``task``'s env on ``device``: YOEO actors and BC (no
+    dataset needed)."""
     from yoeo_policies.registry import Registry, load_policy, shipped_registry_dir
 
     entries = Registry(shipped_registry_dir(), read_only=True).entries(latest_only=True)
     ids = sorted(str(e.id) for e in entries if e.task == task.env_id)
-    return [load_policy(i, kind="bc" if i.split("@")[0].endswith("-bc") else "actor") for i in ids]
+    return [load_policy(i, kind="bc" if i.split("@")[0].endswith("-bc") else "actor", device=device) for i in ids]
 
 
-def make_policies(kind: str, task, k: int) -> tuple[dict, str]:
+def make_policies(kind: str, task, k: int, device: str = "cpu") -> tuple[dict, str]:
     """``k`` policies for ``task`` and what they are: ``linear``, ``sac`` (the SAC behaviour actors of the
     locomotion tasks), or ``trained`` (``sac`` for locomotion, the shipped registry's YOEO actors and BC policies
-    where it has some for the task, in turn, else ``linear``)."""
+    where it has some for the task, in turn, else ``linear``). Shipped policies are loaded on ``device`` (the
+    others move to the observations' device on their first call)."""
     if kind == "trained":
         if task.env_id in LOCOMOTION:
             kind = "sac"
         else:
-            shipped = shipped_policies(task)
+            shipped = shipped_policies(task, device)
             if shipped:
                 return {f"p{j}": shipped[j % len(shipped)] for j in range(k)}, f"shipped ({len(shipped)})"
             kind = "linear"
@@ -111,25 +119,34 @@ def main(argv: list[str] | None = None) -> None:
                         help="warp rows with the env step captured as one CUDA graph (auto) and/or eager (off)")
     parser.add_argument("--fuse", nargs="+", default=["off"], choices=["off", "on"],
                         help="warp rows without and/or with the env step's torch work compiled (fuse_ops)")
+    parser.add_argument("--rollout-graph", nargs="+", default=["auto"], choices=["auto", "off"],
+                        help="warp rows with each whole loop step (policies, env step, bookkeeping) recorded as one "
+                             "CUDA graph (auto) and/or not (off)")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
     args = parser.parse_args(argv)
 
     rows: list[dict] = []
     physics: dict[str, dict[int, float]] = {}
+    torch_device = "cuda" if (args.device or "cuda").startswith("cuda") and torch.cuda.is_available() else "cpu"
     for name in args.tasks:
         task = get_task(name)
         if "warp" in args.backends:
-            for mode, fuse in [(m, f) for f in args.fuse for m in args.step_graph]:
+            variants = [(m, f, r) for f in args.fuse for m in args.step_graph for r in args.rollout_graph]
+            for mode, fuse, loop in variants:
                 for k in args.packed:
-                    policies, source = make_policies(args.policies, task, k)
+                    policies, source = make_policies(args.policies, task, k, torch_device)
                     results = evaluate_many(policies, task, episodes=args.episodes, backend="warp",
                                             device=args.device, max_episode_steps=args.max_steps, progress=False,
-                                            step_graph=None if mode == "auto" else False, fuse_ops=fuse == "on")
-                    captured = results[0].config.get("step_graph")
-                    label = (f"warp ({results[0].device}{', step graph' if captured else ''}"
-                             f"{', fused' if fuse == 'on' else ''})")
+                                            step_graph=None if mode == "auto" else False, fuse_ops=fuse == "on",
+                                            rollout_graph=None if loop == "auto" else False)
+                    config = results[0].config
+                    graphs = ("rollout graph" if config.get("rollout_graph")
+                              else "step graph" if config.get("step_graph") else "")
+                    label = f"warp ({', '.join(x for x in (results[0].device, graphs, 'fused' * (fuse == 'on')) if x)})"
                     row = _row(task.env_id, label, k, results)
                     row["policy_source"] = source
+                    row["capture_errors"] = {key: config[key] for key in ("step_graph_error", "rollout_graph_error")
+                                             if config.get(key)}
                     worlds = k * args.episodes
                     if worlds not in physics.setdefault(task.env_id, {}):
                         physics[task.env_id][worlds] = physics_ms(task, worlds, args.device)
@@ -143,6 +160,9 @@ def main(argv: list[str] | None = None) -> None:
             rows.append({**_row(task.env_id, f"gymnasium ({results[0].device})", 1, results), "policy_source": source})
 
     print(_table(rows), flush=True)
+    for row in rows:
+        for key, error in row.get("capture_errors", {}).items():
+            print(f"{row['task']} K={row['policies']} {row['backend']}: {key}: {error}")
 
     if args.json is not None:
         args.json.write_text(json.dumps({"rows": rows, "cpu_count": os.cpu_count()}, indent=2) + "\n")

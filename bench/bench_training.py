@@ -2,7 +2,8 @@
 
 The straightforward implementation is what one writes first: one ``nn.Module`` per ensemble member and a Python
 loop over members, eager PyTorch. Ours evaluates each ensemble as batched tensors and, on CUDA, replays the whole
-step (sampling, forward, backward, optimiser, EMA) from a captured CUDA graph.
+step (sampling, forward, backward, optimiser, EMA) from a captured CUDA graph. Our rows time the steps training
+runs (``yoeo_policies.steps.training_step``): stage 2 reads the frozen Y's levels from a table built before timing.
 
     python bench/bench_training.py --device cuda --steps 2000
     python bench/bench_training.py --device cpu --steps 50          # a quick look on a laptop
@@ -26,6 +27,7 @@ from yoeo_policies.capture import CapturedStep
 from yoeo_policies.config import YOEOConfig
 from yoeo_policies.data.episodes import Episode, EpisodeDataset
 from yoeo_policies.data.nstep import NStepSampler
+from yoeo_policies.steps import training_step
 from yoeo_policies.trainer import cuda_matmul_tf32
 
 
@@ -184,10 +186,9 @@ def main() -> None:
                     learner.compile_losses()
                 name = "yoeo-policies batched" + (" + compiled losses" if compiled else "") + (
                     " + CUDA graph" if capture else " (eager)") + (" + TF32" if precision == "on" else "")
-                s1 = CapturedStep(lambda: learner.value_step(sampler.sample(100, 5)), capture=capture)
-                add(name, "stage 1", timed(s1, steps, device))
-                s2 = CapturedStep(lambda: learner.action_value_step(sampler.sample(100, 5)), capture=capture)
-                add(name, "stage 2", timed(s2, steps, device))
+                for stage, label in (("stage1", "stage 1"), ("stage2", "stage 2")):
+                    step = CapturedStep(training_step(learner, sampler, 100, stage), capture=capture)
+                    add(name, label, timed(step, steps, device))
 
     gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU x{torch.get_num_threads()} threads"
     print(f"\nYOEO training step, obs {args.obs_dim}, act {args.act_dim}, batch 100 x 5 members, device: {gpu}, "

@@ -1,9 +1,9 @@
 """Where a YOEO training step's GPU time goes: kernels per step, kernel time per step, and the costliest kernels.
 
 The wall time of a captured step is the sum of its kernels' run times plus the gaps between them. This script
-profiles a few replayed steps (CUDA graph, compiled losses, as training runs them) with the torch profiler and
-prints, per stage and matmul precision, the kernel count and total kernel time per step next to the wall time,
-then the kernels that cost most. Kernel time close to wall time means the step is compute-bound; far below it
+profiles a few replayed steps (``yoeo_policies.steps.training_step``, CUDA graph, compiled losses, as training
+runs them) with the torch profiler and prints, per stage and matmul precision, the kernel count and total kernel
+time per step next to the wall time, then the kernels that cost most. Kernel time close to wall time means the step is compute-bound; far below it
 means launch gaps dominate and fewer, larger kernels are the way down.
 
     python bench/profile_training_step.py --device cuda --tf32 off on --json prof.json
@@ -23,6 +23,7 @@ from yoeo_policies.algorithm import YOEOLearner
 from yoeo_policies.capture import CapturedStep
 from yoeo_policies.config import YOEOConfig
 from yoeo_policies.data.nstep import NStepSampler
+from yoeo_policies.steps import training_step
 from yoeo_policies.trainer import cuda_matmul_tf32
 
 
@@ -68,10 +69,8 @@ def main() -> None:
             learner.make_optimizers(capturable=True)
             if not args.no_compile:
                 learner.compile_losses(autotune=autotune == "on")
-            stages = {"stage 1": lambda: learner.value_step(sampler.sample(100, 5)),
-                      "stage 2": lambda: learner.action_value_step(sampler.sample(100, 5))}
-            for stage, fn in stages.items():
-                step = CapturedStep(fn, capture=True)
+            for stage_name, stage in (("stage1", "stage 1"), ("stage2", "stage 2")):
+                step = CapturedStep(training_step(learner, sampler, 100, stage_name), capture=True)
                 wall_ms = timed(step, 1000, device)
                 kernels, kernel_us, top = kernel_table(step, args.steps)
                 rows.append({"tf32": precision, "autotune": autotune, "stage": stage, "wall_ms": wall_ms, "kernels": kernels,

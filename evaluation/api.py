@@ -132,6 +132,7 @@ def evaluate_many(
     graph: bool | None = None,
     step_graph: bool | None = None,
     fuse_ops: bool = False,
+    rollout_graph: bool | None = None,
     warp_sizes: WarpSizes | None = None,
     on_progress: Callable[[list[int]], None] | None = None,
 ) -> list[EvaluationResult]:
@@ -169,6 +170,10 @@ def evaluate_many(
         fuse_ops: warp backend: compile the torch work of each env step and the rollout's per-step bookkeeping
             with ``torch.compile`` (fewer, fused kernels; see :class:`evaluation.warp_env.WarpBatchEnv`). Off by
             default.
+        rollout_graph: warp backend on CUDA: record each whole loop step (policies, env step, bookkeeping) as
+            one CUDA graph (default: when the env step is captured and every policy declares
+            ``cuda_graph_safe``, as yoeo-policies' do; ``True`` also for policies that do not declare it; falls
+            back to eager, with the reason in the result's config).
         warp_sizes: warp backend: contact/constraint buffer sizes (default: the task's).
         on_progress: called after every env step with the number of finished episodes of each
             policy (a list, in order); an exception it raises stops the evaluation and propagates
@@ -212,7 +217,8 @@ def evaluate_many(
             probe(adapter, task, episodes, torch_device)
         records, timing, config = run_warp(
             task, adapters, episodes, seed, device=device, max_episode_steps=max_episode_steps,
-            graph=graph, step_graph=step_graph, fuse_ops=fuse_ops, sizes=warp_sizes, references=horizon_refs,
+            graph=graph, step_graph=step_graph, fuse_ops=fuse_ops, rollout_graph=rollout_graph, sizes=warp_sizes,
+            references=horizon_refs,
             progress=progress,
             on_progress=on_progress,
         )

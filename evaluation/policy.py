@@ -154,6 +154,16 @@ class PolicyAdapter:
         self.layout: ObservationLayout | None = observation_layout(policy)
         """The ``Dict`` observation leaves the policy reads; ``None``: it reads flat observations."""
 
+    def graph_safe_on(self, device: torch.device) -> bool:
+        """Whether the warp backend may record the policy's calls on ``device`` in a CUDA graph with the env step:
+        the policy declares (``cuda_graph_safe = True``) that acting on a device batch is a fixed sequence of
+        device ops with no host reads and no host-side state, and, when it says where it lives (a ``device``
+        attribute), it lives on ``device`` (a policy elsewhere copies through the host)."""
+        if getattr(self.policy, "cuda_graph_safe", False) is not True:
+            return False
+        home = getattr(self.policy, "device", None)
+        return not isinstance(home, torch.device) or home == torch.device(device)
+
     @property
     def reads_dict(self) -> bool:
         """Whether the policy gets the env's ``Dict`` observations rather than the flat ones."""

@@ -27,6 +27,14 @@ class WarpRollout:
     model and compiles/captures the physics (``init_seconds``); :meth:`reset` then :meth:`run` do
     the evaluation. Policies that read ``Dict`` observations (``PolicyAdapter.reads_dict``) get the
     env's ``Dict`` (torch tensors on the device), the others the flat observation.
+
+    ``rollout_graph``: on CUDA, record one whole loop step (every policy's call, the action screen,
+    the env step and the bookkeeping) in one CUDA graph from the second step on, so that a step is
+    one launch. ``None`` (default) does so when the env step would be captured anyway and every
+    policy declares itself capturable (``cuda_graph_safe``, which yoeo-policies' policies do);
+    ``True`` also records policies that do not declare it (you vouch that they make no host reads
+    and keep no host-side state). A loop step that cannot be recorded runs eagerly and
+    :attr:`rollout_graph_error` says why.
     """
 
     def __init__(
@@ -41,6 +49,7 @@ class WarpRollout:
         references: Sequence[ReferenceScore] = (),
         step_graph: bool | None = None,
         fuse_ops: bool = False,
+        rollout_graph: bool | None = None,
     ) -> None:
         self.task = task
         self.policies = list(policies)
@@ -55,6 +64,17 @@ class WarpRollout:
                              [ref.name for ref in self.references])
         self._screen = compiled_if(fuse_ops, self._tally.screen)
         self._accumulate = compiled_if(fuse_ops, self._tally.add)
+        cuda_step = self.env.wp_device.is_cuda and self.env.uses_graph and step_graph is not False
+        if rollout_graph and not cuda_step:
+            raise ValueError("rollout_graph=True needs a CUDA device, a captured physics graph and step_graph "
+                             "not False")
+        self._want_rollout_graph = cuda_step and (
+            rollout_graph is True or (rollout_graph is None and all(p.graph_safe_on(self.env.device) for p in self.policies)))
+        self._actions = torch.zeros(self.env.nworld, task.act_dim, dtype=torch.float32, device=self.env.device)
+        self.rollout_graph_error: str | None = None
+        """Why the loop step could not be recorded in a CUDA graph (``None``: recorded, or not tried)."""
+        self.uses_rollout_graph = False
+        """Whether the last :meth:`run` replayed recorded loop steps."""
 
     @property
     def init_seconds(self) -> float:
@@ -87,10 +107,11 @@ class WarpRollout:
         w = env.nworld
         tally = self._tally
         tally.clear()
-        actions = torch.zeros(w, task.act_dim, dtype=torch.float32, device=env.device)
         if self._first_obs is None:
             raise RuntimeError("call reset(seed) before run()")
         obs, obs_dict = self._first_obs, env.obs_dict
+        graph: torch.cuda.CUDAGraph | None = None
+        self.uses_rollout_graph = False
 
         bar = tqdm(total=env.max_episode_steps, unit="step", desc=task.env_id, disable=not progress,
                    dynamic_ncols=True, leave=False)
@@ -109,20 +130,16 @@ class WarpRollout:
                     on_progress([n - int(a) for a in counts[:-1]])
                 if n_active == 0:
                     break
-            for k, policy in enumerate(self.policies):
-                rows = slice(k * n, (k + 1) * n)
-                chunk = policy.act_torch(map_observation(obs_dict, lambda x, rows=rows: x[rows]) if policy.reads_dict
-                                         else obs[rows])
-                check_action_shape(chunk, n, task.act_dim, policy.name, task)
-                actions[k * n:(k + 1) * n] = chunk
-            active = self._screen(actions)
-            out = env.step(actions, active)
-            self._accumulate(out.reward, out.terminated, out.truncated, out.success, out.nonfinite, out.overflow,
-                             active, env.t)
-            obs, obs_dict = out.obs, out.obs_dict
-            if env.uses_step_graph:  # the captured step's outputs are overwritten by the next step
-                obs = obs.clone()
-                obs_dict = None if obs_dict is None else map_observation(obs_dict, torch.clone)
+            if graph is None and step == 1 and self._want_rollout_graph:
+                graph = self._record_loop_step(obs, obs_dict)
+            if graph is not None:
+                env.replay(graph)
+            else:
+                out = self._loop_step(obs, obs_dict)
+                obs, obs_dict = out.obs, out.obs_dict
+                if env.uses_step_graph:  # the captured step's outputs are overwritten by the next step
+                    obs = obs.clone()
+                    obs_dict = None if obs_dict is None else map_observation(obs_dict, torch.clone)
             step += 1
             bar.set_postfix_str(f"episodes done {w - n_active}/{w}", refresh=False)
             bar.update(1)
@@ -154,6 +171,52 @@ class WarpRollout:
                 ))
             per_policy.append(records)
         return per_policy
+
+
+    def _loop_step(self, obs: torch.Tensor, obs_dict: dict | None):  # -> StepOutput
+        """Every policy's actions for its worlds, the action screen, one env step and its bookkeeping."""
+        env, task, n = self.env, self.task, self.episodes
+        for k, policy in enumerate(self.policies):
+            rows = slice(k * n, (k + 1) * n)
+            chunk = policy.act_torch(map_observation(obs_dict, lambda x, rows=rows: x[rows]) if policy.reads_dict
+                                     else obs[rows])
+            check_action_shape(chunk, n, task.act_dim, policy.name, task)
+            self._actions[rows] = chunk
+        active = self._screen(self._actions)
+        out = env.step(self._actions, active)
+        self._accumulate(out.reward, out.terminated, out.truncated, out.success, out.nonfinite, out.overflow,
+                         active, env.t)
+        return out
+
+    def _record_loop_step(self, obs: torch.Tensor, obs_dict: dict | None) -> torch.cuda.CUDAGraph | None:
+        """A CUDA graph of :meth:`_loop_step` that reads the observations the previous replay left in
+        buffers of its own (filled with ``obs`` now); ``None`` when recording failed (the reason is kept)."""
+        obs_in = obs.clone()
+        dict_in = None if obs_dict is None else map_observation(obs_dict, torch.clone)
+
+        def loop_step() -> None:
+            out = self._loop_step(obs_in, dict_in)
+            obs_in.copy_(out.obs)
+            if dict_in is not None:
+                _copy_leaves(dict_in, out.obs_dict)
+
+        try:
+            graph, _ = self.env.capture_steps(loop_step)
+        except Exception as exc:  # noqa: BLE001 - the eager loop computes the same, only slower
+            self._want_rollout_graph = False
+            self.rollout_graph_error = f"{type(exc).__name__}: {exc}"
+            return None
+        self.uses_rollout_graph = True
+        return graph
+
+
+def _copy_leaves(dst: dict, src: dict) -> None:
+    """Copy every tensor of the nested dict ``src`` into the same place of ``dst``, in place."""
+    for key, value in dst.items():
+        if isinstance(value, dict):
+            _copy_leaves(value, src[key])
+        else:
+            value.copy_(src[key])
 
 
 class _Tally:
@@ -219,11 +282,12 @@ def run_warp(
     step_graph: bool | None = None,
     fuse_ops: bool = False,
     on_progress: Callable[[list[int]], None] | None = None,
+    rollout_graph: bool | None = None,
 ) -> tuple[list[list[EpisodeRecord]], dict[str, float], dict[str, object]]:
     """Evaluate the policies on one Warp batch: (records per policy, timing, config)."""
     rollout = WarpRollout(task, policies, episodes, device=device, max_episode_steps=max_episode_steps,
                           graph=graph, sizes=sizes, references=references, step_graph=step_graph,
-                          fuse_ops=fuse_ops)
+                          fuse_ops=fuse_ops, rollout_graph=rollout_graph)
     start = time.perf_counter()
     rollout.reset(seed)
     records = rollout.run(progress=progress, on_progress=on_progress)
@@ -231,6 +295,8 @@ def run_warp(
     timing = {"init_s": rollout.init_seconds, "run_s": run_s, "total_s": rollout.init_seconds + run_s}
     env = rollout.env
     config = {"worlds": env.nworld, "graph": env.uses_graph, "step_graph": env.uses_step_graph,
-              "step_graph_error": env.step_graph_error, "fuse_ops": env.fuses_ops, "frame_skip": env.frame_skip,
+              "step_graph_error": env.step_graph_error, "rollout_graph": rollout.uses_rollout_graph,
+              "rollout_graph_error": rollout.rollout_graph_error, "fuse_ops": env.fuses_ops,
+              "frame_skip": env.frame_skip,
               "nconmax": env.sizes.nconmax, "njmax": env.sizes.njmax}
     return records, timing, config

@@ -5,12 +5,14 @@ from __future__ import annotations
 import contextlib
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence, TypeVar
 
 import numpy as np
 import torch
 
 from evaluation.tasks.base import ResetSample, Sim, Task, TaskState, WarpSizes
+
+_T = TypeVar("_T")
 
 _STATE_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "time", "ctrl")
 """Data fields that carry a world from one step to the next (restored for frozen worlds)."""
@@ -187,6 +189,7 @@ class WarpBatchEnv:
         self._step_inputs: tuple[torch.Tensor, torch.Tensor] | None = None
         self._step_output: StepOutput | None = None
         self._stepped = False  # the step graph is captured from the second step on (the first warms up)
+        self._recording = False  # inside _record: steps run their body with raw substep launches
         self.fuses_ops = bool(fuse_ops)
         self._pre_physics_fn = compiled_if(fuse_ops, self._pre_physics)
         self._post_physics_fn = compiled_if(fuse_ops, self._post_physics)
@@ -212,6 +215,9 @@ class WarpBatchEnv:
                 yield
                 return
             caller = torch.cuda.current_stream(self.device)
+            if caller == self._torch_stream:  # nested (a step inside capture_steps): already ordered
+                yield
+                return
             self._torch_stream.wait_stream(caller)
             stack.enter_context(torch.cuda.stream(self._torch_stream))
             stack.enter_context(wp.ScopedStream(self._wp_stream))
@@ -355,6 +361,8 @@ class WarpBatchEnv:
         with self._scope():
             action = action.to(device=self.device, dtype=torch.float32)
             active = self._all_active if active is None else active.to(device=self.device, dtype=torch.bool)
+            if self._recording:  # inside capture_steps: the caller's graph takes the raw substep launches
+                return self._step_body(action, active, self._substeps)
             if self._want_step_graph and self._step_graph is None and self._stepped:
                 self._capture_step(action, active)
             if self._step_graph is not None:
@@ -369,24 +377,58 @@ class WarpBatchEnv:
 
     def _capture_step(self, action: torch.Tensor, active: torch.Tensor) -> None:
         """Record :meth:`_step_body` (physics as raw substep launches) into a torch CUDA graph on the
-        env stream; Warp is told the capture is external so its launches join the same graph."""
-        import warp as wp
-
+        env stream; on failure the env keeps stepping eagerly and :attr:`step_graph_error` says why."""
         inputs = (action.clone(), active.clone())
-        graph = torch.cuda.CUDAGraph()
         try:
-            with torch.cuda.graph(graph, stream=self._torch_stream, capture_error_mode="thread_local"):
-                wp.capture_begin(device=self.wp_device, stream=self._wp_stream, external=True,
-                                 capture_mode=wp.CaptureMode.THREAD_LOCAL)
-                try:
-                    output = self._step_body(*inputs, self._substeps)
-                finally:
-                    wp.capture_end(device=self.wp_device, stream=self._wp_stream)
+            graph, output = self._record(lambda: self._step_body(*inputs, self._substeps))
         except Exception as exc:  # noqa: BLE001 - the eager step computes the same, only slower
             self._want_step_graph = False
             self.step_graph_error = f"{type(exc).__name__}: {exc}"
             return
         self._step_graph, self._step_inputs, self._step_output = graph, inputs, output
+
+    def _record(self, fn: Callable[[], _T]) -> tuple[torch.cuda.CUDAGraph, _T]:
+        """``fn()`` recorded into a torch CUDA graph on the env stream (call inside :meth:`_scope`). Warp is
+        told the capture is external, so the physics launches that ``fn`` makes join the same graph."""
+        import warp as wp
+
+        graph = torch.cuda.CUDAGraph()
+        self._recording = True
+        try:
+            with torch.cuda.graph(graph, stream=self._torch_stream, capture_error_mode="thread_local"):
+                wp.capture_begin(device=self.wp_device, stream=self._wp_stream, external=True,
+                                 capture_mode=wp.CaptureMode.THREAD_LOCAL)
+                try:
+                    output = fn()
+                finally:
+                    wp.capture_end(device=self.wp_device, stream=self._wp_stream)
+        finally:
+            self._recording = False
+        return graph, output
+
+    def capture_steps(self, fn: Callable[[], _T]) -> tuple[torch.cuda.CUDAGraph, _T]:
+        """Record ``fn()``, which may call :meth:`step` (and anything else on the device, e.g. a policy),
+        into one torch CUDA graph; replay it with :meth:`replay`.
+
+        The steps that ``fn`` makes are recorded as raw physics launches (not this env's own step graph),
+        so one replay runs the whole of ``fn`` with a single launch. ``fn`` must be a fixed sequence of
+        device ops with no host reads; what it reads and writes must live in tensors that outlive the
+        graph (the graph replays on the same memory). The env must have stepped eagerly at least once
+        since construction (kernel loading), and so must everything else ``fn`` runs.
+
+        Raises:
+            ValueError: not on CUDA, or the physics is not captured in a graph.
+            RuntimeError: (or any error of ``fn``) the capture failed; the env's state is unchanged.
+        """
+        if not self.wp_device.is_cuda or self._graph is None:
+            raise ValueError("capture_steps needs a CUDA device and a captured physics graph")
+        with self._scope():
+            return self._record(fn)
+
+    def replay(self, graph: torch.cuda.CUDAGraph) -> None:
+        """Replay a graph recorded by :meth:`capture_steps`, ordered after the caller's queued work."""
+        with self._scope():
+            graph.replay()
 
     def _step_body(self, action: torch.Tensor, active: torch.Tensor, physics: Callable[[], None]) -> StepOutput:
         """One env step as a fixed sequence of device ops (no host reads), updating the env in place."""

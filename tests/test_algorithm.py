@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from yoeo_policies.algorithm import YOEOLearner, quantile_huber_loss, soft_upper_bound
+from yoeo_policies.algorithm import YOEOLearner, lookup_value_levels, quantile_huber_loss, soft_upper_bound
 from yoeo_policies.config import YOEOConfig
 from yoeo_policies.data.episodes import Episode, EpisodeDataset
 from yoeo_policies.data.nstep import NStepSampler
@@ -196,3 +196,66 @@ def test_compile_losses_auto_compiles_on_cuda_only():
     assert not YOEOConfig.from_dict({"compile_losses": False}).compiles_losses_on(torch.device("cuda"))
     with pytest.raises(ValueError, match="compile_losses"):
         YOEOConfig(compile_losses="yes")  # type: ignore[arg-type]
+
+
+def mixed_episodes(obs_dim: int = 3, act_dim: int = 2, seed: int = 0) -> EpisodeDataset:
+    """Random episodes, terminal, truncated and unfinished, some shorter than n = 3."""
+    rng = np.random.default_rng(seed)
+    eps = []
+    for i, length in enumerate([8, 2, 5, 1, 11, 4, 6]):
+        term, trunc = np.zeros(length, bool), np.zeros(length, bool)
+        term[-1], trunc[-1] = i % 3 == 0, i % 3 == 1
+        eps.append(Episode(rng.standard_normal((length + 1, obs_dim)).astype(np.float32),
+                           rng.uniform(-1, 1, (length, act_dim)).astype(np.float32), rng.standard_normal(length),
+                           term, trunc))
+    return EpisodeDataset(eps, dataset_id="mixed-episodes")
+
+
+def stage2_learner(value_members: int, q_members: int) -> tuple[YOEOLearner, NStepSampler]:
+    """A learner whose Y has had a few updates (so members and levels differ), on ``mixed_episodes``."""
+    torch.manual_seed(0)
+    config = small_config(n_step=3)
+    config.value.ensemble_size, config.action_value.ensemble_size = value_members, q_members
+    config.value.lr = 1e-2
+    sampler = NStepSampler(mixed_episodes(), n=3, truncation="bootstrap")
+    learner = YOEOLearner(3, 2, config)
+    for _ in range(5):
+        learner.value_step(sampler.sample(32, value_members))
+    return learner, sampler
+
+
+@pytest.mark.parametrize("value_members, q_members", [(2, 2), (5, 3)])
+def test_the_stage2_value_level_table_gives_y_of_each_batch(value_members, q_members):
+    learner, sampler = stage2_learner(value_members, q_members)
+    assert ((sampler.discounts > 0) & ~sampler.next_action_valid).any()  # truncated ends bootstrap from s_T
+    table = learner.stage2_value_levels(sampler, chunk_rows=7)  # chunks that split episodes
+    assert table.shape == (q_members, sampler.num_states, 3)
+    torch.testing.assert_close(learner.stage2_value_levels(sampler), table, rtol=1e-6, atol=1e-6)
+    for seed in range(3):
+        batch = sampler.sample(64, q_members, generator=torch.Generator().manual_seed(seed))
+        got = lookup_value_levels(table, batch.indices)
+        with torch.no_grad():
+            at_next = learner._y_levels(batch.next_observations, learner.stage2_levels)
+            at_start = learner._y_levels(batch.observations, learner.stage2_levels)
+        torch.testing.assert_close(got[..., 0], at_next[..., 0], rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(got[..., 1:], at_start[..., 1:], rtol=1e-6, atol=1e-6)
+    # the three levels differ, and so do the members, so that a swapped column or member would show
+    assert (table[..., 1] - table[..., 2]).abs().min() > 1e-4
+    assert (table[0] - table[1]).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="chunk_rows"):
+        learner.stage2_value_levels(sampler, chunk_rows=0)
+
+
+@pytest.mark.parametrize("value_members, q_members", [(2, 2), (5, 3)])
+def test_action_value_loss_from_the_table_equals_the_loss_that_runs_y(value_members, q_members):
+    learner, sampler = stage2_learner(value_members, q_members)
+    table = learner.stage2_value_levels(sampler)
+    batch = sampler.sample(64, q_members, generator=torch.Generator().manual_seed(1))
+    torch.manual_seed(5)
+    loss, metrics = learner.action_value_loss(batch)
+    torch.manual_seed(5)
+    table_loss, table_metrics = learner.action_value_loss(batch, lookup_value_levels(table, batch.indices))
+    torch.testing.assert_close(table_loss, loss, rtol=1e-6, atol=1e-6)
+    assert table_metrics.keys() == metrics.keys() and {"q/policy_violation", "q/uniform_violation"} <= metrics.keys()
+    for key in metrics:
+        torch.testing.assert_close(table_metrics[key], metrics[key], rtol=1e-6, atol=1e-6, msg=key)

@@ -188,3 +188,47 @@ def test_float64_tables() -> None:
     assert sampler.returns.dtype == torch.float64 and sampler.states.dtype == torch.float64
     torch.testing.assert_close(sampler.mc_returns, torch.tensor(MC, dtype=torch.float64))
     torch.testing.assert_close(sampler.next_observations[:, 0], torch.tensor([3.0, 4.0, 4.0, 4.0], dtype=torch.float64))
+
+
+def random_episodes(seed: int = 0) -> EpisodeDataset:
+    """Random observations, actions and rewards; terminal, truncated and unfinished episodes, some shorter than n."""
+    rng = np.random.default_rng(seed)
+    eps = []
+    for i, length in enumerate([7, 2, 5, 1, 9, 4]):
+        term, trunc = np.zeros(length, bool), np.zeros(length, bool)
+        term[-1], trunc[-1] = i % 3 == 0, i % 3 == 1
+        obs = rng.standard_normal((length + 1, 3)).astype(np.float32)
+        act = rng.uniform(-1, 1, (length, 2)).astype(np.float32)
+        eps.append(Episode(obs, act, rng.standard_normal(length), term, trunc))
+    return EpisodeDataset(eps)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("truncation", ["bootstrap", "drop"])
+def test_packed_gather_gives_the_fields_of_the_separate_tables(truncation: str, dtype: torch.dtype) -> None:
+    sampler = NStepSampler(random_episodes(), n=N, gamma=GAMMA, truncation=truncation, dtype=dtype)
+    torch.testing.assert_close(sampler.states, sampler.observations[sampler.state_index], rtol=0, atol=0)
+    batch = sampler.sample(200, 3, generator=torch.Generator().manual_seed(0))
+    idx = batch.indices
+    assert idx.shape == (3, 200) and set(idx.flatten().tolist()) == set(sampler.sample_index.tolist())
+    if truncation == "drop":
+        assert sampler.size < sampler.num_states
+    padded = torch.cat([sampler.actions, sampler.actions.new_zeros(1, sampler.actions.shape[1])])
+    action_index = torch.as_tensor(build_nstep_tables(random_episodes(), N, GAMMA, truncation).next_action_index)
+    expected = {
+        "observations": sampler.states[idx],
+        "actions": sampler.actions[idx],
+        "returns": sampler.returns[idx],
+        "discounts": sampler.discounts[idx],
+        "next_observations": sampler.observations[sampler.next_index[idx]],
+        "next_actions": padded[action_index[idx]],
+        "next_action_valid": sampler.next_action_valid[idx],
+    }
+    for name, value in expected.items():
+        got = getattr(batch, name)
+        assert got.dtype == value.dtype and got.shape == value.shape, name
+        assert torch.equal(got, value), name
+    valid = batch.next_action_valid
+    assert valid.any() and not valid.all()
+    assert (batch.next_actions[~valid] == 0).all()
+    assert torch.equal(sampler.gather(idx[0, :5]).returns, sampler.returns[idx[0, :5]])  # any index shape

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from .config import YOEOConfig
-from .data.nstep import NStepBatch
+from .data.nstep import NStepBatch, NStepSampler
 from .nn import ActionValueEnsemble, DeterministicActor, QuantileValueEnsemble, kernels_and_biases
 
 
@@ -48,6 +48,15 @@ def soft_upper_bound(bound: torch.Tensor, q_values: torch.Tensor, temperature: f
     """Eq. 3's soft constraint ``T log[exp(Y/T) + sum_k exp(Q_k/T)]``; ``bound (E, B)``, ``q_values (E, B, K)``."""
     logits = torch.cat([bound.unsqueeze(-1), q_values], dim=-1) / temperature
     return temperature * torch.logsumexp(logits, dim=-1)
+
+
+def lookup_value_levels(table: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
+    """A batch's rows of a :meth:`YOEOLearner.stage2_value_levels` table in one gather.
+
+    ``table (E, N, 3)``, ``indices (E, B)`` start states (``NStepBatch.indices``; member ``e`` reads its own
+    table row ``e``) -> ``(E, B, 3)``.
+    """
+    return torch.gather(table, 1, indices.unsqueeze(-1).expand(-1, -1, table.shape[-1]))
 
 
 class YOEOLearner(nn.Module):
@@ -148,7 +157,7 @@ class YOEOLearner(nn.Module):
         """One stage-1 update of every Y member and its EMA target."""
         optimizer = self.optimizers["value"]
         losses = self.value_loss(batch)
-        optimizer.zero_grad(set_to_none=False)
+        optimizer.zero_grad(set_to_none=True)
         losses.sum().backward()
         self._optimizer_steps["value"]()
         with torch.no_grad():
@@ -169,11 +178,40 @@ class YOEOLearner(nn.Module):
         taus = levels.expand(value_members, size, levels.shape[0])
         return self.value(obs, taus)[:members]
 
-    def action_value_loss(self, batch: NStepBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    @torch.no_grad()
+    def stage2_value_levels(self, sampler: NStepSampler, chunk_rows: int = 8192) -> torch.Tensor:
+        """The fixed Y levels of stage 2 for every start state of ``sampler``, to be gathered per batch.
+
+        Returns ``(E_q, N, 3)`` on the sampler's device: ``[Y_e(s_{t+k}; 0.5), Y_e(s_t; tau_1), Y_e(s_t; tau_2)]``
+        at the levels of :attr:`stage2_levels` for each Q member ``e`` (its paired Y member, as in the step) and
+        start state. Y is evaluated once per distinct observation row (``sampler.observations``), ``chunk_rows``
+        rows at a time, then indexed by ``sampler.next_index`` and ``sampler.state_index``. Valid while Y is left
+        unchanged (stage 2); :func:`lookup_value_levels` gathers a batch's levels from it.
+        """
+        if chunk_rows < 1:
+            raise ValueError(f"chunk_rows must be >= 1, got {chunk_rows}")
+        observations = sampler.observations
+        members, value_members = self.q.ensemble_size, self.value.ensemble_size
+        levels = self.stage2_levels
+        row_levels = observations.new_empty(members, observations.shape[0], levels.shape[0])
+        for start in range(0, observations.shape[0], chunk_rows):
+            rows = observations[start : start + chunk_rows]
+            shared = rows.unsqueeze(0).expand(value_members, -1, -1)
+            taus = levels.expand(value_members, rows.shape[0], levels.shape[0])
+            row_levels[:, start : start + rows.shape[0]] = self.value(shared, taus)[:members]
+        target, upper, lower = (row_levels[:, sampler.next_index, 0], row_levels[:, sampler.state_index, 1],
+                                row_levels[:, sampler.state_index, 2])
+        return torch.stack([target, upper, lower], dim=-1)
+
+    def action_value_loss(
+        self, batch: NStepBatch, value_levels: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Eq. 2 with Eq. 3 for every ``Q_e`` on its own batch; returns the summed loss and metrics.
 
-        The three Y levels (median at s_{t+n}, tau_1 and tau_2 at s_t) come from one pass of Y, and Q on data,
-        actor-proposed and uniform actions from one pass of Q, to keep the step to few kernels.
+        ``value_levels (E, B, 3)``: the batch's Y levels (median at s_{t+n}, tau_1 and tau_2 at s_t), e.g.
+        gathered from :meth:`stage2_value_levels` by :func:`lookup_value_levels`; when ``None`` they come from one
+        pass of Y here. Q on data, actor-proposed and uniform actions comes from one pass of Q, to keep the step
+        to few kernels.
         """
         qc = self.config.action_value
         obs, actions = batch.observations, batch.actions
@@ -181,11 +219,13 @@ class YOEOLearner(nn.Module):
         samples = qc.num_action_samples
         regularize = qc.regularizer_weight > 0 and (qc.use_actor_regularizer or qc.use_uniform_regularizer)
         with torch.no_grad():
-            levels = self.stage2_levels
-            both = torch.cat([batch.next_observations, obs], dim=1)
-            y = self._y_levels(both, levels)  # (E, 2B, 3)
-            targets = batch.returns + batch.discounts * y[:, :size, 0]
-            bound_hi, bound_lo = y[:, size:, 1], y[:, size:, 2]
+            if value_levels is None:
+                both = torch.cat([batch.next_observations, obs], dim=1)
+                y = self._y_levels(both, self.stage2_levels)  # (E, 2B, 3)
+                next_median, bound_hi, bound_lo = y[:, :size, 0], y[:, size:, 1], y[:, size:, 2]
+            else:
+                next_median, bound_hi, bound_lo = value_levels.unbind(-1)
+            targets = batch.returns + batch.discounts * next_median
             groups = [actions.unsqueeze(2)]
             if regularize and qc.use_actor_regularizer:
                 noise = (torch.randn(members, size, samples, self.act_dim, device=obs.device)
@@ -228,17 +268,22 @@ class YOEOLearner(nn.Module):
             aggregated = q_values.mean(dim=0)
         return -aggregated.mean()
 
-    def action_value_step(self, batch: NStepBatch) -> dict[str, torch.Tensor]:
-        """Update theta with Eq. 2, then phi against the updated ``min_e Q_e`` on member 0's states."""
+    def action_value_step(
+        self, batch: NStepBatch, value_levels: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Update theta with Eq. 2, then phi against the updated ``min_e Q_e`` on member 0's states.
+
+        ``value_levels``: the batch's fixed Y levels, as in :meth:`action_value_loss` (``None``: computed here).
+        """
         q_optimizer, actor_optimizer = self.optimizers["q"], self.optimizers["actor"]
-        loss, metrics = self.action_value_loss(batch)
-        q_optimizer.zero_grad(set_to_none=False)
+        loss, metrics = self.action_value_loss(batch, value_levels)
+        q_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self._optimizer_steps["q"]()
 
         actor_params = list(self.actor.parameters())
         actor_loss = self.actor_loss(batch.observations[0])
-        actor_optimizer.zero_grad(set_to_none=False)
+        actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward(inputs=actor_params)
         self._optimizer_steps["actor"]()
         metrics["actor/loss"] = actor_loss.detach()

@@ -170,7 +170,7 @@ class BCLearner(nn.Module):
         """One Adam step on :meth:`loss`; device-side only, so it can be captured in a CUDA graph."""
         optimizer = self.optimizers["actor"]
         loss = self.loss(obs, actions)
-        optimizer.zero_grad(set_to_none=False)
+        optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         return {"bc/loss": loss.detach()}

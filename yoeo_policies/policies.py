@@ -26,7 +26,7 @@ from .bc import BCLearner, load_bc_checkpoint, save_bc_checkpoint
 from .checkpoint import CheckpointMetadata, DatasetRecord, load_checkpoint, require_modules, save_checkpoint
 from .data.adapters import IdentityAdapter, ObservationAdapter, adapter_for_space, adapter_from_json
 from .data.episodes import EpisodeDataset
-from .neighbours import NeighbourIndex, build_index
+from .neighbours import ExactIndex, NeighbourIndex, build_index
 
 Array = np.ndarray | torch.Tensor
 _P = TypeVar("_P", bound="_LearnerPolicy")
@@ -89,9 +89,16 @@ class _ActionBox:
         self._torch = {"low": torch.from_numpy(self.low.astype(np.float32)),
                        "high": torch.from_numpy(self.high.astype(np.float32)),
                        "low_in": torch.from_numpy(low32), "high_in": torch.from_numpy(high32)}
+        self._on_device: dict[tuple[str, torch.device], torch.Tensor] = {}
 
     def _t(self, name: str, like: torch.Tensor) -> torch.Tensor:
-        return self._torch[name].to(like.device)
+        """Bound ``name`` on ``like``'s device, copied there once (a per-call copy would make every CUDA step
+        wait on a host transfer, and could not be recorded in a CUDA graph)."""
+        key = (name, like.device)
+        cached = self._on_device.get(key)
+        if cached is None:
+            cached = self._on_device[key] = self._torch[name].to(like.device)
+        return cached
 
     def to_env_numpy(self, normalised: np.ndarray) -> np.ndarray:
         actions = self.low + (normalised.astype(np.float64) + 1.0) / 2.0 * (self.high - self.low)
@@ -282,6 +289,10 @@ def _leaves(obs: Mapping[str, Any]) -> list[Any]:
 class _Policy(_LearnerPolicy):
     """The policy interface: ``__call__``, ``act``, SB3-style ``predict``."""
 
+    #: ``act(batch, check_finite=False)`` on a CUDA tensor is a fixed sequence of device ops (no host reads, no
+    #: host-side state), so the warp evaluation backend may record it in a CUDA graph with the env step.
+    cuda_graph_safe = True
+
     def _act(self, obs: torch.Tensor, as_torch: bool) -> Array:
         """Actions ``(B, act_dim)`` for checked observations: torch float32 or NumPy of the space's dtype."""
         raise NotImplementedError
@@ -464,6 +475,11 @@ class NonParametricPolicy(_Policy):
         if self.device != previous:
             self._place(self.device)
         return self
+
+    @property
+    def cuda_graph_safe(self) -> bool:  # type: ignore[override]
+        """True when the exact index searches on the networks' device (faiss and hnswlib go through the host)."""
+        return isinstance(self.index, ExactIndex) and self.index.device == self.device
 
     def candidate_indices(self, obs: torch.Tensor) -> torch.Tensor:
         """Dataset indices ``(B, k)`` of the nearest states to checked flat observations ``(B, obs_dim)``."""

@@ -26,13 +26,14 @@ from tqdm.auto import tqdm
 from . import diagnostics
 from ._io import atomic_write_json, atomic_write_text
 from .algorithm import YOEOLearner
-from .capture import CapturedStep, should_capture
+from .capture import CapturedStep, StepFn, should_capture
 from .config import YOEOConfig
 from .data.episodes import Episode, EpisodeDataset
 from .data.nstep import NStepSampler
 from .resume import (ResumeMismatchError, check_same_run, decode_floats, encode_floats, field_value,
                      history_from_tensors, history_tensors, learner_state, load_learner_state, mark_finished,
                      prepare_out_dir, read_resume_tensors, restore_rng, resume_path, rng_state, write_resume_point)
+from .steps import training_step
 
 #: Why a call of :func:`train` / :func:`~yoeo_policies.bc.train_bc` returned.
 STOP_COMPLETE = "complete"  # every stage done, final checkpoint written
@@ -180,9 +181,6 @@ def cuda_matmul_tf32(enabled: bool) -> Iterator[None]:
         torch.backends.cuda.matmul.allow_tf32 = previous
 
 
-StepFn = Callable[[], dict[str, torch.Tensor]]
-
-
 class StageRunner:
     """One training stage: ``steps`` updates of ``step_fn``, advanced in chunks by :meth:`advance`.
 
@@ -191,7 +189,8 @@ class StageRunner:
     resumed stage (``steps_done > 0``) captures again. Metrics are logged as stage ``name`` every
     ``config.log_interval`` steps and at the stage's end, the only host reads of the step's outputs. Nothing here
     synchronises the device except logging and the end of the stage (the current stream only), so runners of
-    several runs can be advanced in turn on their own CUDA streams.
+    several runs can be advanced in turn on their own CUDA streams. A finished stage lets go of ``step_fn`` (and of
+    what it holds, such as stage 2's table of Y levels).
 
     Args:
         name: the stage (``stage1``, ``stage2``, ``bc``): metrics CSV ``{name}_metrics.csv`` and progress bar.
@@ -209,7 +208,8 @@ class StageRunner:
                  log: MetricsLog, steps_done: int = 0, seconds: float = 0.0, progress: bool = False) -> None:
         if not 0 <= steps_done <= steps:
             raise ValueError(f"{name}: steps_done must be between 0 and {steps}, got {steps_done}")
-        self.name, self.step_fn, self.steps, self.config = name, step_fn, steps, config
+        self.name, self.steps, self.config = name, steps, config
+        self.step_fn: StepFn | None = step_fn
         self.device, self.log, self.progress = device, log, progress
         self.steps_done, self.seconds = steps_done, seconds
         self.capture = should_capture(config.capture, device) and steps - steps_done > 8
@@ -240,6 +240,7 @@ class StageRunner:
         ran = 0
         with cuda_matmul_tf32(self.config.tf32):
             if self._step is None:
+                assert self.step_fn is not None  # released only once the stage is done
                 if self.progress:
                     self._bar = tqdm(total=self.steps, initial=self.steps_done, desc=self.name, unit="step",
                                      dynamic_ncols=True, mininterval=1.0)
@@ -274,6 +275,7 @@ class StageRunner:
             if self.device.type == "cuda":
                 torch.cuda.current_stream(self.device).synchronize()
             self._step = None  # frees the graph
+        self.step_fn = None
         self.close()
 
     def close(self) -> None:
@@ -580,12 +582,9 @@ class YOEORun(StagedRun):
         self._begin(saved, tensors)
 
     def _step_fn(self, stage: str) -> StepFn:
-        learner, sampler, batch = self.learner, self.sampler, self.config.batch_size
-        if stage == "stage1":
-            members = self.config.value.ensemble_size
-            return lambda: learner.value_step(sampler.sample(batch, members))
-        members = self.config.action_value.ensemble_size
-        return lambda: learner.action_value_step(sampler.sample(batch, members))
+        # stage 2's step evaluates the frozen Y over the dataset once, here (at the stage's start or on resume)
+        with cuda_matmul_tf32(self.config.tf32):
+            return training_step(self.learner, self.sampler, self.config.batch_size, stage)
 
     def _end_stage(self, stage: str) -> None:
         if stage == "stage1":

@@ -18,7 +18,7 @@ ProgressFn = Callable[[list[int]], bool]
 """Called with the episodes done per job of the batch (in order); returning False stops the batch."""
 
 #: ``evaluate_many`` options an executor may set for every batch it runs.
-EVALUATE_OPTIONS = ("num_envs", "vectorization", "graph", "step_graph", "fuse_ops")
+EVALUATE_OPTIONS = ("num_envs", "vectorization", "graph", "step_graph", "fuse_ops", "rollout_graph")
 
 
 class BatchStopped(Exception):

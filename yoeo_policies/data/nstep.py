@@ -146,9 +146,13 @@ class NStepSampler:
         dtype: floating dtype of observations, actions, returns and discounts.
 
     Attributes (tensors on ``device``, indexed by start state in dataset order): ``states``, ``actions``,
-    ``returns``, ``steps``, ``discounts``, ``next_index`` (into ``observations``, which holds every observation
-    including each episode's final one), ``next_action_valid``, ``mc_returns``, ``mc_truncated``,
-    ``episode_index``, ``timestep``, ``sample_index``.
+    ``returns``, ``steps``, ``discounts``, ``state_index`` and ``next_index`` (rows of ``s_t`` and ``s_{t+k}`` in
+    ``observations``, which holds every observation including each episode's final one), ``next_action_valid``,
+    ``mc_returns``, ``mc_truncated``, ``episode_index``, ``timestep``, ``sample_index``.
+
+    A batch is one gather from a packed table holding each start state's tuple in one row,
+    ``[s_t | a_t | R | discount | s_{t+k} | a_{t+k} | next_action_valid]`` (``dtype``; validity as 0/1), and
+    views of its columns; the attributes above are separate tensors for everything else.
     """
 
     def __init__(
@@ -183,6 +187,7 @@ class NStepSampler:
             return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.bool, device=self.device)
 
         self.observations = floats(tables.observations)
+        self.state_index = ints(tables.state_index)
         self.states = floats(tables.observations[tables.state_index])
         self.actions = floats(tables.actions)
         self._actions_padded = torch.cat([self.actions, self.actions.new_zeros(1, self.actions.shape[1])])
@@ -199,6 +204,24 @@ class NStepSampler:
         self.sample_index = ints(tables.sample_index)
         self._samples_all = tables.sample_index.size == tables.returns.size
         self._size = int(tables.sample_index.size)
+        self._packed, self._columns = self._pack()
+
+    def _pack(self) -> tuple[torch.Tensor, dict[str, slice]]:
+        """The packed tuple table ``(N, width)`` and the column range of each ``NStepBatch`` field in it."""
+        fields = {
+            "observations": self.states,
+            "actions": self.actions,
+            "returns": self.returns.unsqueeze(1),
+            "discounts": self.discounts.unsqueeze(1),
+            "next_observations": self.next_observations,
+            "next_actions": self.next_actions,
+            "next_action_valid": self.next_action_valid.to(self.dtype).unsqueeze(1),
+        }
+        columns, start = {}, 0
+        for name, values in fields.items():
+            columns[name] = slice(start, start + values.shape[1])
+            start += values.shape[1]
+        return torch.cat(list(fields.values()), dim=1), columns
 
     @property
     def size(self) -> int:
@@ -221,15 +244,21 @@ class NStepSampler:
         return self.observations[self.next_index]
 
     def gather(self, indices: torch.Tensor) -> NStepBatch:
-        """The tuples at the given start-state indices (any shape), as an ``NStepBatch`` of that leading shape."""
+        """The tuples at the given start-state indices (any shape), as an ``NStepBatch`` of that leading shape.
+
+        One gather of packed rows; the fields are views of its columns (not contiguous), except
+        ``next_action_valid``, a comparison of its column.
+        """
+        rows = self._packed[indices]
+        columns = self._columns
         return NStepBatch(
-            observations=self.states[indices],
-            actions=self.actions[indices],
-            returns=self.returns[indices],
-            discounts=self.discounts[indices],
-            next_observations=self.observations[self.next_index[indices]],
-            next_actions=self._actions_padded[self._next_action_index[indices]],
-            next_action_valid=self.next_action_valid[indices],
+            observations=rows[..., columns["observations"]],
+            actions=rows[..., columns["actions"]],
+            returns=rows[..., columns["returns"].start],
+            discounts=rows[..., columns["discounts"].start],
+            next_observations=rows[..., columns["next_observations"]],
+            next_actions=rows[..., columns["next_actions"]],
+            next_action_valid=rows[..., columns["next_action_valid"].start] > 0.5,
             indices=indices,
         )
 

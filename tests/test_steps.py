@@ -1,0 +1,96 @@
+"""The training steps the trainer runs: the same updates as the learner's own steps, and stage 2's table of Y
+levels built at the stage's start and on resume, kept out of the resume point and freed at the stage's end."""
+
+from __future__ import annotations
+
+import gc
+import weakref
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from yoeo_policies import YOEOConfig
+from yoeo_policies.algorithm import YOEOLearner
+from yoeo_policies.data import contextual_bandit_dataset
+from yoeo_policies.data.nstep import NStepSampler
+from yoeo_policies.steps import ActionValueStep, ValueStep, training_step
+from yoeo_policies.trainer import YOEORun
+
+STEPS = 6
+
+
+def tiny_config(value_members: int = 2, q_members: int = 2) -> YOEOConfig:
+    config = YOEOConfig(n_step=1, batch_size=16, log_interval=3, diagnostics_states=32)
+    config.value.hidden = config.action_value.hidden = config.actor.hidden = (16, 16)
+    config.value.feature_dim = config.value.num_cosines = 8
+    config.value.num_quantiles = config.value.num_target_quantiles = 4
+    config.value.ensemble_size, config.action_value.ensemble_size = value_members, q_members
+    config.action_value.num_action_samples = 3
+    config.value.steps = config.action_value.steps = STEPS
+    return config
+
+
+@pytest.fixture(scope="module")
+def bandit():
+    return contextual_bandit_dataset(num_samples=200, seed=0)
+
+
+def _learner(config: YOEOConfig) -> YOEOLearner:
+    torch.manual_seed(0)
+    return YOEOLearner(2, 1, config)
+
+
+def _parameters(learner: YOEOLearner) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in learner.state_dict().items()}
+
+
+def test_the_steps_make_the_learners_own_updates(bandit):
+    config = tiny_config(value_members=3, q_members=2)
+    sampler = NStepSampler(bandit, n=1)
+    ours, direct = _learner(config), _learner(config)
+    stage1 = training_step(ours, sampler, 16, "stage1")
+    assert isinstance(stage1, ValueStep)
+    for seed in range(3):
+        torch.manual_seed(seed)
+        got = stage1()
+        torch.manual_seed(seed)
+        assert torch.equal(got["value/loss"], direct.value_step(sampler.sample(16, 3))["value/loss"])
+    stage2 = training_step(ours, sampler, 16, "stage2")
+    assert isinstance(stage2, ActionValueStep) and stage2.value_levels.shape == (2, sampler.num_states, 3)
+    for seed in range(3):
+        torch.manual_seed(10 + seed)
+        got = stage2()
+        torch.manual_seed(10 + seed)
+        expected = direct.action_value_step(sampler.sample(16, 2))
+        assert got.keys() == expected.keys()
+        for key in expected:
+            torch.testing.assert_close(got[key], expected[key], rtol=1e-5, atol=1e-6, msg=key)
+    ours_state, direct_state = _parameters(ours), _parameters(direct)
+    for key in direct_state:
+        torch.testing.assert_close(ours_state[key], direct_state[key], rtol=1e-5, atol=1e-6, msg=key)
+    with pytest.raises(ValueError, match="unknown YOEO stage"):
+        training_step(ours, sampler, 16, "stage3")
+
+
+def test_stage2_builds_its_table_at_the_start_and_on_resume_keeps_it_out_of_the_resume_point_and_frees_it(
+        bandit, tmp_path):
+    out = tmp_path / "run"
+    run = YOEORun(bandit, tiny_config(), out, device="cpu", progress=False)
+    assert isinstance(run.runner.step_fn, ValueStep)
+    run.advance(STEPS + 2)
+    assert run.stage == "stage2" and run.steps_done == STEPS + 2
+    step = run.runner.step_fn
+    assert isinstance(step, ActionValueStep)
+    assert torch.equal(step.value_levels, run.learner.stage2_value_levels(run.sampler))  # Y as stage 1 left it
+    run.save_resume_point()
+    saved = load_file(out / "resume" / "tensors.safetensors")
+    assert all(tensor.shape != step.value_levels.shape for tensor in saved.values())
+
+    resumed = YOEORun(bandit, None, out, device="cpu", progress=False, resume=True)
+    assert resumed.stage == "stage2" and isinstance(resumed.runner.step_fn, ActionValueStep)
+    assert torch.equal(resumed.runner.step_fn.value_levels, step.value_levels)
+    table = weakref.ref(resumed.runner.step_fn.value_levels)
+    assert resumed.advance() and resumed.done
+    gc.collect()
+    assert table() is None

@@ -1,0 +1,58 @@
+"""The zero-argument update of each YOEO stage, as the trainer runs it and the benchmarks time it.
+
+Each call samples one batch per ensemble member and makes one update; it is a fixed sequence of device ops with no
+host synchronisation, so :class:`~yoeo_policies.capture.CapturedStep` can replay it from a CUDA graph.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .algorithm import YOEOLearner, lookup_value_levels
+from .capture import StepFn
+from .data.nstep import NStepSampler
+
+STAGES = ("stage1", "stage2")
+
+
+class ValueStep:
+    """Stage 1: one update of the Y ensemble (and its EMA target) on ``batch_size`` tuples per Y member."""
+
+    def __init__(self, learner: YOEOLearner, sampler: NStepSampler, batch_size: int) -> None:
+        self.learner, self.sampler, self.batch_size = learner, sampler, batch_size
+        self.members = learner.config.value.ensemble_size
+
+    def __call__(self) -> dict[str, torch.Tensor]:
+        return self.learner.value_step(self.sampler.sample(self.batch_size, self.members))
+
+
+class ActionValueStep:
+    """Stage 2: one update of Q and the actor on ``batch_size`` tuples per Q member.
+
+    Y is frozen in stage 2, so its levels at every start state are computed once, at construction
+    (:meth:`~yoeo_policies.algorithm.YOEOLearner.stage2_value_levels`), and each step gathers its batch's rows
+    from that table (``value_levels``) instead of running Y. Build the step after Y's last update; the table lives
+    as long as the step does.
+    """
+
+    def __init__(self, learner: YOEOLearner, sampler: NStepSampler, batch_size: int) -> None:
+        self.learner, self.sampler, self.batch_size = learner, sampler, batch_size
+        self.members = learner.config.action_value.ensemble_size
+        self.value_levels = learner.stage2_value_levels(sampler)
+
+    def __call__(self) -> dict[str, torch.Tensor]:
+        batch = self.sampler.sample(self.batch_size, self.members)
+        return self.learner.action_value_step(batch, lookup_value_levels(self.value_levels, batch.indices))
+
+
+def training_step(learner: YOEOLearner, sampler: NStepSampler, batch_size: int, stage: str) -> StepFn:
+    """The update of ``stage`` (``"stage1"`` or ``"stage2"``) on batches of ``batch_size`` per member.
+
+    Building the stage-2 step evaluates Y over the whole dataset (see :class:`ActionValueStep`); do it under the
+    matmul precision the steps run with.
+    """
+    if stage == "stage1":
+        return ValueStep(learner, sampler, batch_size)
+    if stage == "stage2":
+        return ActionValueStep(learner, sampler, batch_size)
+    raise ValueError(f"unknown YOEO stage {stage!r}; known: {STAGES}")
