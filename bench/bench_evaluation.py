@@ -122,6 +122,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rollout-graph", nargs="+", default=["auto"], choices=["auto", "off"],
                         help="warp rows with each whole loop step (policies, env step, bookkeeping) recorded as one "
                              "CUDA graph (auto) and/or not (off)")
+    parser.add_argument("--physics-steps", type=int, default=200,
+                        help="env steps of physics alone timed per task and number of worlds")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
     args = parser.parse_args(argv)
 
@@ -149,7 +151,7 @@ def main(argv: list[str] | None = None) -> None:
                                              if config.get(key)}
                     worlds = k * args.episodes
                     if worlds not in physics.setdefault(task.env_id, {}):
-                        physics[task.env_id][worlds] = physics_ms(task, worlds, args.device)
+                        physics[task.env_id][worlds] = physics_ms(task, worlds, args.device, args.physics_steps)
                     row["physics_ms"] = physics[task.env_id][worlds]
                     row["overhead_pct"] = 100.0 * (row["ms_per_batch_step"] / row["physics_ms"] - 1.0)
                     rows.append(row)
