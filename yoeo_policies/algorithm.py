@@ -92,7 +92,8 @@ class YOEOLearner(nn.Module):
         options: dict[str, object] = {"fallback_random": True}
         if autotune:
             options.update({"max_autotune": True, "max_autotune_gemm": True})
-        self.value_loss = torch.compile(self.value_loss, dynamic=False, options=options)  # type: ignore[method-assign]
+        self._value_objective = torch.compile(  # type: ignore[method-assign]
+            self._value_objective, dynamic=False, options=options)
         self.action_value_loss = torch.compile(  # type: ignore[method-assign]
             self.action_value_loss, dynamic=False, options=options)
         self.actor_loss = torch.compile(self.actor_loss, dynamic=False, options=options)  # type: ignore[method-assign]
@@ -153,17 +154,22 @@ class YOEOLearner(nn.Module):
             targets = batch.returns.unsqueeze(-1) + batch.discounts.unsqueeze(-1) * next_quantiles
         return quantile_huber_loss(predictions, targets, taus, vc.huber_kappa)
 
+    def _value_objective(self, batch: NStepBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """The summed stage-1 loss to differentiate and the members' mean loss to log (one compiled region)."""
+        losses = self.value_loss(batch)
+        return losses.sum(), losses.detach().mean()
+
     def value_step(self, batch: NStepBatch) -> dict[str, torch.Tensor]:
         """One stage-1 update of every Y member and its EMA target."""
         optimizer = self.optimizers["value"]
-        losses = self.value_loss(batch)
+        total, mean_loss = self._value_objective(batch)
         optimizer.zero_grad(set_to_none=True)
-        losses.sum().backward()
+        total.backward()
         self._optimizer_steps["value"]()
         with torch.no_grad():
             self._ema(list(self.value_target.parameters()), list(self.value.parameters()),
                       self.config.value.target_update_rate)
-        return {"value/loss": losses.detach().mean()}
+        return {"value/loss": mean_loss}
 
     # ------------------------------------------------------------------ stage 2
     def _y_levels(self, obs: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
