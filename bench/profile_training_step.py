@@ -55,6 +55,7 @@ def main() -> None:
     parser.add_argument("--autotune", nargs="+", default=["off"], choices=["off", "on"],
                         help="compile the losses with Inductor's matmul autotuning off and/or on")
     parser.add_argument("--steps", type=int, default=20, help="profiled steps per row")
+    parser.add_argument("--timed-steps", type=int, default=1000, help="steps timed for each row's wall time")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     device = torch.device(args.device)
@@ -71,7 +72,7 @@ def main() -> None:
                 learner.compile_losses(autotune=autotune == "on")
             for stage_name, stage in (("stage1", "stage 1"), ("stage2", "stage 2")):
                 step = CapturedStep(training_step(learner, sampler, 100, stage_name), capture=True)
-                wall_ms = timed(step, 1000, device)
+                wall_ms = timed(step, args.timed_steps, device)
                 kernels, kernel_us, top = kernel_table(step, args.steps)
                 rows.append({"tf32": precision, "autotune": autotune, "stage": stage, "wall_ms": wall_ms, "kernels": kernels,
                              "kernel_us": kernel_us, "top": top})
