@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from typing import Callable, Sequence
 
@@ -29,7 +30,7 @@ class WarpRollout:
     env's ``Dict`` (torch tensors on the device), the others the flat observation.
 
     ``rollout_graph``: on CUDA, record one whole loop step (every policy's call, the action screen,
-    the env step and the bookkeeping) in one CUDA graph from the second step on, so that a step is
+    the env step and the bookkeeping) in one CUDA graph from the third step on, so that a step is
     one launch. ``None`` (default) does so when the env step would be captured anyway and every
     policy declares itself capturable (``cuda_graph_safe``, which yoeo-policies' policies do);
     ``True`` also records policies that do not declare it (you vouch that they make no host reads
@@ -130,12 +131,15 @@ class WarpRollout:
                     on_progress([n - int(a) for a in counts[:-1]])
                 if n_active == 0:
                     break
-            if graph is None and step == 1 and self._want_rollout_graph:
+            if graph is None and step == 2 and self._want_rollout_graph:
                 graph = self._record_loop_step(obs, obs_dict)
             if graph is not None:
                 env.replay(graph)
             else:
-                out = self._loop_step(obs, obs_dict)
+                # Before recording, one loop step runs on the env's stream, where the graph will be recorded, so
+                # that what the policies set up lazily per stream (e.g. cuBLAS workspaces) exists by then.
+                with env.stream_scope() if step == 1 and self._want_rollout_graph else contextlib.nullcontext():
+                    out = self._loop_step(obs, obs_dict)
                 obs, obs_dict = out.obs, out.obs_dict
                 if env.uses_step_graph:  # the captured step's outputs are overwritten by the next step
                     obs = obs.clone()

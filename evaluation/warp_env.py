@@ -226,6 +226,11 @@ class WarpBatchEnv:
             finally:
                 caller.wait_stream(self._torch_stream)
 
+    def stream_scope(self) -> contextlib.AbstractContextManager[None]:
+        """Run the caller's torch work of the block on this env's stream (CUDA), ordered after the caller's queued
+        work and before what the caller queues afterwards; on the CPU only the Warp device is scoped."""
+        return self._scope()
+
     def synchronize(self) -> None:
         """Wait for all queued work of this env (for timing)."""
         if self._torch_stream is not None:

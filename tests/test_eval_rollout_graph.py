@@ -94,9 +94,9 @@ def test_recorded_loop_step_computes_what_the_eager_loop_computes(monkeypatch: p
     recorded = stand_in_recorder(monkeypatch, rollout)
     assert records_of(rollout) == eager
     assert rollout.uses_rollout_graph and rollout.rollout_graph_error is None
-    # recorded once, at the second step; every later step replays (up to the sync after the last episode ends)
+    # recorded once, at the third step; every later step replays (up to the sync after the last episode ends)
     longest = max(length for records in eager for _, length, *_ in records)
-    assert len(recorded) == 1 and recorded[0].replays == -(-longest // _SYNC_EVERY) * _SYNC_EVERY - 1
+    assert len(recorded) == 1 and recorded[0].replays == -(-longest // _SYNC_EVERY) * _SYNC_EVERY - 2
 
 
 def test_recorded_loop_step_carries_dict_observations(monkeypatch: pytest.MonkeyPatch) -> None:
