@@ -419,7 +419,8 @@ class WarpBatchEnv:
         so one replay runs the whole of ``fn`` with a single launch. ``fn`` must be a fixed sequence of
         device ops with no host reads; what it reads and writes must live in tensors that outlive the
         graph (the graph replays on the same memory). The env must have stepped eagerly at least once
-        since construction (kernel loading), and so must everything else ``fn`` runs.
+        since construction (kernel loading), and everything else ``fn`` runs must have run once on this
+        env's stream (inside :meth:`stream_scope`), so that nothing is set up lazily during the recording.
 
         Raises:
             ValueError: not on CUDA, or the physics is not captured in a graph.
