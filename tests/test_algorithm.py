@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from yoeo_policies.algorithm import YOEOLearner, lookup_value_levels, quantile_huber_loss, soft_upper_bound
-from yoeo_policies.config import YOEOConfig
+from yoeo_policies.config import CPU_COMPILE_MIN_STEPS, YOEOConfig
 from yoeo_policies.data.episodes import Episode, EpisodeDataset
 from yoeo_policies.data.nstep import NStepSampler
 from yoeo_policies.nn import EnsembleMLP
@@ -187,12 +187,23 @@ def test_compiled_losses_give_the_eager_updates():
     assert runs[0][1][0].abs().sum() > 0
 
 
-def test_compile_losses_auto_compiles_on_cuda_only():
-    """The default compiles the losses on CUDA (measured faster there) and not on the CPU; an explicit bool wins."""
+def test_compile_losses_auto_compiles_on_cuda_and_for_long_cpu_runs_with_a_compiler(monkeypatch):
+    """The default compiles the losses on CUDA, and on the CPU only where it pays (a stage of at least
+    CPU_COMPILE_MIN_STEPS steps) and can work (a C++ compiler); an explicit bool wins."""
+    import yoeo_policies.config as config_module
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
     config = YOEOConfig()
     assert config.compile_losses == "auto"
-    assert config.compiles_losses_on(torch.device("cuda")) and not config.compiles_losses_on(torch.device("cpu"))
-    assert YOEOConfig(compile_losses=True).compiles_losses_on(torch.device("cpu"))
+    monkeypatch.setattr(config_module, "cxx_compiler_available", lambda: True)
+    assert config.compiles_losses_on(cuda) and config.compiles_losses_on(cpu)  # 1M steps per stage
+    config.value.steps = config.action_value.steps = CPU_COMPILE_MIN_STEPS - 1
+    assert not config.compiles_losses_on(cpu) and config.compiles_losses_on(cuda)
+    config.action_value.steps = CPU_COMPILE_MIN_STEPS
+    assert config.compiles_losses_on(cpu) and not config.compiles_losses_on(torch.device("mps"))
+    monkeypatch.setattr(config_module, "cxx_compiler_available", lambda: False)
+    assert not config.compiles_losses_on(cpu) and config.compiles_losses_on(cuda)
+    assert YOEOConfig(compile_losses=True).compiles_losses_on(cpu)
     assert not YOEOConfig.from_dict({"compile_losses": False}).compiles_losses_on(torch.device("cuda"))
     with pytest.raises(ValueError, match="compile_losses"):
         YOEOConfig(compile_losses="yes")  # type: ignore[arg-type]

@@ -41,7 +41,9 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["train", "--dataset", "synthetic:hopper:300", "--out", str(run), "--device", "cpu",
                  "--value-steps", "4", "--q-steps", "4"]) == 0
-    assert json.loads((run / "train_config.json").read_text())["yoeo"]["value"]["steps"] == 4
+    written = json.loads((run / "train_config.json").read_text())
+    assert written["yoeo"]["value"]["steps"] == 4
+    assert written["compiled_losses"] is False  # 4 steps on the CPU: compiling would cost more than it saves
     capsys.readouterr()
     results = tmp_path / "eval.json"
     assert main(["evaluate", str(run), "--episodes", "2", "--backend", "gymnasium", "--out", str(results)]) == 0

@@ -3,8 +3,19 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import shutil
 from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
+
+CPU_COMPILE_MIN_STEPS = 20_000
+"""``compile_losses="auto"`` compiles on the CPU for runs with a stage at least this long (see
+:meth:`YOEOConfig.compiles_losses_on`)."""
+
+
+def cxx_compiler_available() -> bool:
+    """Whether a C++ compiler that Inductor's CPU backend can use is on the ``PATH`` (``$CXX``, ``g++``, ``clang++``)."""
+    return any(shutil.which(name) for name in (os.environ.get("CXX", ""), "g++", "clang++", "c++") if name)
 
 
 @dataclass
@@ -121,13 +132,20 @@ class YOEOConfig:
                 raise ValueError(f"invalid YOEOConfig: {message}")
 
     def compiles_losses_on(self, device: Any) -> bool:
-        """Resolve ``compile_losses`` for a device: ``"auto"`` compiles on CUDA only.
+        """Resolve ``compile_losses`` for a device. ``"auto"`` compiles on CUDA, and on the CPU when a stage runs at
+        least :data:`CPU_COMPILE_MIN_STEPS` steps and a C++ compiler is installed (Inductor's CPU kernels are C++).
 
-        On an H100 the compiled losses make a CUDA-graph step 16-18% faster (bench/bench_training.py); on the CPU
-        compilation costs more than it saves in short runs.
+        On an H100 the compiled losses make a CUDA-graph step 16-18% faster (bench/bench_training.py). On 2 CPU
+        cores compiling takes about 40 s and then saves about 20 ms per stage-1 step (66 -> 45 ms) and 7 ms per
+        stage-2 step (47 -> 40 ms), so it pays from a few thousand steps on and costs more than it saves in short
+        runs.
         """
         if self.compile_losses == "auto":
-            return getattr(device, "type", str(device)) == "cuda"
+            kind = getattr(device, "type", str(device))
+            if kind == "cuda":
+                return True
+            long_run = max(self.value.steps, self.action_value.steps) >= CPU_COMPILE_MIN_STEPS
+            return kind == "cpu" and long_run and cxx_compiler_available()
         return bool(self.compile_losses)
 
     def to_dict(self) -> dict[str, Any]:

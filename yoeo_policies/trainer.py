@@ -564,6 +564,7 @@ class YOEORun(StagedRun):
             atomic_write_json(out_path / "train_config.json", {
                 "yoeo": config.to_dict(), "dataset_id": dataset.dataset_id, "env_id": self.env_id,
                 "device": str(self.device), "dataset_sha256": self.identity["dataset_sha256"],
+                "compiled_losses": config.compiles_losses_on(self.device),
             })
         seed_everything(config.seed)
         device = self.device
