@@ -69,8 +69,8 @@ class WarpRollout:
         if rollout_graph and not cuda_step:
             raise ValueError("rollout_graph=True needs a CUDA device, a captured physics graph and step_graph "
                              "not False")
-        self._want_rollout_graph = cuda_step and (
-            rollout_graph is True or (rollout_graph is None and all(p.graph_safe_on(self.env.device) for p in self.policies)))
+        declared = all(p.graph_safe_on(self.env.device) for p in self.policies)
+        self._want_rollout_graph = cuda_step and (rollout_graph is True or (rollout_graph is None and declared))
         self._actions = torch.zeros(self.env.nworld, task.act_dim, dtype=torch.float32, device=self.env.device)
         self.rollout_graph_error: str | None = None
         """Why the loop step could not be recorded in a CUDA graph (``None``: recorded, or not tried)."""
@@ -175,7 +175,6 @@ class WarpRollout:
                 ))
             per_policy.append(records)
         return per_policy
-
 
     def _loop_step(self, obs: torch.Tensor, obs_dict: dict | None):  # -> StepOutput
         """Every policy's actions for its worlds, the action screen, one env step and its bookkeeping."""

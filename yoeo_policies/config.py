@@ -14,7 +14,7 @@ CPU_COMPILE_MIN_STEPS = 20_000
 
 
 def cxx_compiler_available() -> bool:
-    """Whether a C++ compiler that Inductor's CPU backend can use is on the ``PATH`` (``$CXX``, ``g++``, ``clang++``)."""
+    """Whether a C++ compiler for Inductor's CPU backend is on the ``PATH`` (``$CXX``, ``g++``, ``clang++``, ``c++``)."""
     return any(shutil.which(name) for name in (os.environ.get("CXX", ""), "g++", "clang++", "c++") if name)
 
 
