@@ -16,6 +16,18 @@ from evaluation.tasks.base import Task, WarpSizes
 BACKENDS = ("auto", "warp", "gymnasium")
 
 
+def warp_devices(device: str | None = None) -> tuple[str, torch.device]:
+    """The warp backend's Warp device (``device``, default: CUDA when Warp sees one, else the CPU) and the torch
+    device of the same processor, where the policies it evaluates should live (a policy elsewhere makes every
+    step copy observations and actions through the host)."""
+    import warp as wp
+
+    from evaluation.warp_env import default_warp_device
+
+    warp_device = device or default_warp_device()
+    return warp_device, torch.device(wp.device_to_torch(warp_device))
+
+
 def resolve_backend(backend: str) -> str:
     """``"auto"`` -> ``"warp"`` when Warp sees a CUDA device, else ``"gymnasium"``."""
     if backend not in BACKENDS:
@@ -206,13 +218,9 @@ def evaluate_many(
     steps = int(max_episode_steps or task.max_episode_steps)
 
     if backend == "warp":
-        import warp as wp
-
         from evaluation.warp_backend import run_warp
-        from evaluation.warp_env import default_warp_device
 
-        device = device or default_warp_device()
-        torch_device = torch.device(wp.device_to_torch(device))
+        device, torch_device = warp_devices(device)
         for adapter in adapters:
             probe(adapter, task, episodes, torch_device)
         records, timing, config = run_warp(

@@ -123,3 +123,16 @@ def test_dataset_spaces_follow_the_adapter_layout_when_no_env_kwargs_are_recorde
     flat = EpisodeDataset([Episode(np.zeros((2, 11)), np.zeros((1, 3)), np.zeros(1), np.zeros(1, bool),
                                    np.ones(1, bool))], env_id="Hopper-v5")
     assert dataset_spaces(flat)[0].shape == (11,)
+
+
+def test_evaluate_loads_the_policy_where_the_backend_simulates(monkeypatch) -> None:
+    """On warp the policy goes to the simulator's device (a CPU policy would copy every step through the host); on
+    gymnasium, whose workers hand NumPy observations, it stays on the CPU."""
+    import torch
+
+    import evaluation.api
+    from yoeo_policies.cli import _policy_device
+
+    monkeypatch.setattr(evaluation.api, "warp_devices", lambda device=None: ("cuda:0", torch.device("cuda", 0)))
+    assert _policy_device("warp") == "cuda:0"
+    assert _policy_device("gymnasium") == "cpu"

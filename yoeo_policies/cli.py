@@ -238,12 +238,19 @@ def _train(args: argparse.Namespace, train) -> int:
     return 0
 
 
+def _policy_device(backend: str) -> str:
+    """Where a policy evaluated on ``backend`` runs: on warp the simulator's device, else the CPU."""
+    from evaluation.api import resolve_backend, warp_devices
+
+    return str(warp_devices()[1]) if resolve_backend(backend) == "warp" else "cpu"
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import evaluation
 
     from .registry import load_policy
 
-    policy = load_policy(args.policy, kind=args.policy_kind)
+    policy = load_policy(args.policy, kind=args.policy_kind, device=_policy_device(args.backend))
     task = args.task or policy.env_id
     result = evaluation.evaluate(policy, task, episodes=args.episodes, backend=args.backend, seed=args.seed,
                                  output=args.out)
@@ -275,8 +282,9 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
     from .registry import load_policy, locate_policy
 
     kinds = ["actor", "nonparametric"] if args.nonparametric else ["actor"]
-    policies: dict[str, Any] = {f"yoeo-{kind}": load_policy(args.policy, kind=kind) for kind in kinds}
-    policies["bc"] = load_policy(_baseline_id(args.policy), kind="bc")
+    device = _policy_device(args.backend)
+    policies: dict[str, Any] = {f"yoeo-{kind}": load_policy(args.policy, kind=kind, device=device) for kind in kinds}
+    policies["bc"] = load_policy(_baseline_id(args.policy), kind="bc", device=device)
     task = next(iter(policies.values())).env_id
     print(f"[1/2] loaded {args.policy} ({', '.join(kinds)}) and {_baseline_id(args.policy)} for {task}")
     print(f"[2/2] evaluating each for {args.episodes} episodes ({args.backend} backend, seed {args.seed})")

@@ -492,13 +492,11 @@ def evaluate_suite(
 def _devices(backend: str, device: str, torch: Any) -> tuple[str, str | None]:
     """The policies' torch device and the Warp device (``None`` off warp)."""
     if backend == "warp":
-        import warp as wp
+        from evaluation.api import warp_devices
 
-        from evaluation.warp_env import default_warp_device
-
-        warp_device = default_warp_device() if device in ("auto", None) else str(device)
         try:
-            return str(torch.device(wp.device_to_torch(warp_device))), warp_device
+            warp_device, on = warp_devices(None if device in ("auto", None) else str(device))
+            return str(on), warp_device
         except Exception as exc:  # noqa: BLE001 - warp's own error for a bad device string
             raise SuiteEvalError(f"device {device!r} is not a Warp device ({exc}); use auto, cpu or cuda:N") from exc
     if device in ("auto", None):

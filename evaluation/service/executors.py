@@ -113,9 +113,7 @@ def run_batch(
     Raises:
         BatchStopped: ``on_progress`` returned False.
     """
-    import torch
-
-    from evaluation.api import evaluate_many, resolve_backend
+    from evaluation.api import evaluate_many, resolve_backend, warp_devices
     from evaluation.policy import PolicyAdapter
     from evaluation.tasks import get_task
 
@@ -124,12 +122,8 @@ def run_batch(
     device = "cpu"
     warp_device = None
     if backend == "warp":
-        import warp as wp
-
-        from evaluation.warp_env import default_warp_device
-
-        warp_device = default_warp_device()
-        device = str(torch.device(wp.device_to_torch(warp_device)))
+        warp_device, on = warp_devices()
+        device = str(on)
     task = get_task(batch.task)
     outcomes: dict[str, JobOutcome] = {}
     policies: dict[str, Any] = {}
