@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from typing import Any, Callable, Mapping, Sequence
 
 import torch
@@ -223,6 +224,11 @@ def evaluate_many(
         device, torch_device = warp_devices(device)
         for adapter in adapters:
             probe(adapter, task, episodes, torch_device)
+            home = getattr(adapter.policy, "device", None)
+            if isinstance(home, torch.device) and home != torch_device:
+                warnings.warn(f"policy {adapter.name!r} lives on {home} but the warp backend simulates on "
+                              f"{torch_device}: every step copies observations and actions through the host; move "
+                              f"it first (policy.to({str(torch_device)!r}))", stacklevel=2)
         records, timing, config = run_warp(
             task, adapters, episodes, seed, device=device, max_episode_steps=max_episode_steps,
             graph=graph, step_graph=step_graph, fuse_ops=fuse_ops, rollout_graph=rollout_graph, sizes=warp_sizes,

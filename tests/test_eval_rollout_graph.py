@@ -164,3 +164,10 @@ def test_cuda_policy_that_reads_the_host_falls_back_to_eager() -> None:
                       progress=False)
     assert not result.config["rollout_graph"] and "capture" in result.config["rollout_graph_error"].lower()
     assert all(r.length > 0 for r in result.records)
+
+
+def test_a_policy_away_from_the_simulator_is_warned_about() -> None:
+    policy = LinearPolicy(11, 3)
+    policy.device = torch.device("meta")  # not where the warp backend simulates (here: the CPU)
+    with pytest.warns(UserWarning, match="lives on meta but the warp backend simulates on cpu"):
+        evaluate(policy, "hopper", episodes=2, backend="warp", device="cpu", max_episode_steps=3, progress=False)
