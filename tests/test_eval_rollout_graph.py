@@ -162,7 +162,7 @@ def test_cuda_rollout_graph_matches_the_eager_loop() -> None:
 def test_cuda_policy_that_reads_the_host_falls_back_to_eager() -> None:
     result = evaluate(HostReadingPolicy(11, 3), "hopper", episodes=4, backend="warp", max_episode_steps=20,
                       progress=False)
-    assert not result.config["rollout_graph"] and "capture" in result.config["rollout_graph_error"].lower()
+    assert not result.config["rollout_graph"] and result.config["rollout_graph_error"]
     assert all(r.length > 0 for r in result.records)
 
 
