@@ -224,9 +224,8 @@ def evaluate_many(
         device, torch_device = warp_devices(device)
         for adapter in adapters:
             probe(adapter, task, episodes, torch_device)
-            home = getattr(adapter.policy, "device", None)
-            if isinstance(home, torch.device) and home != torch_device:
-                warnings.warn(f"policy {adapter.name!r} lives on {home} but the warp backend simulates on "
+            if adapter.home is not None and adapter.home != torch_device:
+                warnings.warn(f"policy {adapter.name!r} lives on {adapter.home} but the warp backend simulates on "
                               f"{torch_device}: every step copies observations and actions through the host; move "
                               f"it first (policy.to({str(torch_device)!r}))", stacklevel=2)
         records, timing, config = run_warp(

@@ -161,8 +161,13 @@ class PolicyAdapter:
         attribute), it lives on ``device`` (a policy elsewhere copies through the host)."""
         if getattr(self.policy, "cuda_graph_safe", False) is not True:
             return False
+        return self.home is None or self.home == torch.device(device)
+
+    @property
+    def home(self) -> torch.device | None:
+        """Where the policy says it lives (its ``device`` attribute, when that is a ``torch.device``)."""
         home = getattr(self.policy, "device", None)
-        return not isinstance(home, torch.device) or home == torch.device(device)
+        return home if isinstance(home, torch.device) else None
 
     @property
     def reads_dict(self) -> bool:
