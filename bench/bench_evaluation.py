@@ -178,7 +178,7 @@ def physics_ms(task, worlds: int, device: str | None, steps: int = 200) -> float
 
     env = WarpBatchEnv(task, worlds, device=device, step_graph=False)
     env.reset(seeds=0)
-    with env._scope():
+    with env.stream_scope():
         for _ in range(5):
             env._physics()
         env.synchronize()

@@ -72,7 +72,7 @@ def compare(task_name: str, worlds: int, steps: int, fuse_ops: bool = False) -> 
             mask[1::4] = True
             env.reset(seeds=1000, mask=mask)
         action = torch.rand(worlds, task.act_dim, device="cuda", generator=gen) * 2 - 1
-        with env._scope():  # the env's own stream, as env.step uses (Warp and torch ordered on it)
+        with env.stream_scope():  # the env's own stream, as env.step uses (Warp and torch ordered on it)
             snap = _snapshot(env)
             first = _outputs(env._step_body(action, active, env._physics))
             _restore(env, snap)

@@ -65,7 +65,7 @@ class WarpRollout:
                              [ref.name for ref in self.references])
         self._screen = compiled_if(fuse_ops, self._tally.screen)
         self._accumulate = compiled_if(fuse_ops, self._tally.add)
-        cuda_step = self.env.wp_device.is_cuda and self.env.uses_graph and step_graph is not False
+        cuda_step = self.env.can_record_steps and step_graph is not False
         if rollout_graph and not cuda_step:
             raise ValueError("rollout_graph=True needs a CUDA device, a captured physics graph and step_graph "
                              "not False")

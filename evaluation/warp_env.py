@@ -151,7 +151,7 @@ class WarpBatchEnv:
             self._wp_stream = wp.stream_from_torch(self._torch_stream)
 
         self.mjm = task.warp_mj_model()
-        with self._scope():
+        with self.stream_scope():
             batch_sizes = {name: self.nworld for name in task.batched_model_fields}
             self.m = mjw.put_model(self.mjm, batch_sizes=batch_sizes or None)
             self.m.opt.warn_overflow = 0  # overflows are reported per episode instead of printed
@@ -182,9 +182,9 @@ class WarpBatchEnv:
         self.obs_dict: dict[str, Any] | None = None
         """The env's ``Dict`` observation of every world (with ``dict_observations``; set by ``reset``)."""
         self._all_active = torch.ones(self.nworld, dtype=torch.bool, device=self.device)
-        if step_graph and (not self.wp_device.is_cuda or self._graph is None):
+        if step_graph and not self.can_record_steps:
             raise ValueError("step_graph=True needs a CUDA device and a captured physics graph")
-        self._want_step_graph = self.wp_device.is_cuda and self._graph is not None and step_graph is not False
+        self._want_step_graph = self.can_record_steps and step_graph is not False
         self._step_graph: torch.cuda.CUDAGraph | None = None
         self._step_inputs: tuple[torch.Tensor, torch.Tensor] | None = None
         self._step_output: StepOutput | None = None
@@ -200,8 +200,8 @@ class WarpBatchEnv:
     # ---- device scope --------------------------------------------------------------------------
 
     @contextlib.contextmanager
-    def _scope(self) -> Iterator[None]:
-        """Run torch and Warp work on this env's stream, ordered after and before the caller's.
+    def stream_scope(self) -> Iterator[None]:
+        """Run the block's torch and Warp work on this env's stream, ordered after and before the caller's.
 
         On CUDA the env has its own stream (graph capture cannot use the legacy default stream): on
         entry it waits for the caller's queued work (the policy's actions), and on exit the caller's
@@ -226,11 +226,6 @@ class WarpBatchEnv:
             finally:
                 caller.wait_stream(self._torch_stream)
 
-    def stream_scope(self) -> contextlib.AbstractContextManager[None]:
-        """Run the caller's torch work of the block on this env's stream (CUDA), ordered after the caller's queued
-        work and before what the caller queues afterwards; on the CPU only the Warp device is scoped."""
-        return self._scope()
-
     def synchronize(self) -> None:
         """Wait for all queued work of this env (for timing)."""
         if self._torch_stream is not None:
@@ -240,6 +235,11 @@ class WarpBatchEnv:
     def uses_graph(self) -> bool:
         """Whether the physics substeps replay a captured graph."""
         return self._graph is not None
+
+    @property
+    def can_record_steps(self) -> bool:
+        """Whether env steps can be recorded in a torch CUDA graph: a CUDA device and captured physics."""
+        return self.wp_device.is_cuda and self._graph is not None
 
     @property
     def uses_step_graph(self) -> bool:
@@ -298,7 +298,7 @@ class WarpBatchEnv:
         def stacked(arrays: Sequence[np.ndarray], dtype: torch.dtype) -> torch.Tensor:
             return torch.from_numpy(np.stack(arrays)).to(device=self.device, dtype=dtype)
 
-        with self._scope():
+        with self.stream_scope():
             self._reset_mask.zero_()
             self._reset_mask[index] = True
             mjw.reset_data(self.m, self.d, reset=self._reset_mask_wp)
@@ -363,7 +363,7 @@ class WarpBatchEnv:
     def step(self, action: torch.Tensor, active: torch.Tensor | None = None) -> StepOutput:
         """Advance the active worlds by one env step with ``action`` (``(nworld, act_dim)``,
         on this env's device); inactive worlds are left exactly as they are."""
-        with self._scope():
+        with self.stream_scope():
             action = action.to(device=self.device, dtype=torch.float32)
             active = self._all_active if active is None else active.to(device=self.device, dtype=torch.bool)
             if self._recording:  # inside capture_steps: the caller's graph takes the raw substep launches
@@ -393,7 +393,7 @@ class WarpBatchEnv:
         self._step_graph, self._step_inputs, self._step_output = graph, inputs, output
 
     def _record(self, fn: Callable[[], _T]) -> tuple[torch.cuda.CUDAGraph, _T]:
-        """``fn()`` recorded into a torch CUDA graph on the env stream (call inside :meth:`_scope`). Warp is
+        """``fn()`` recorded into a torch CUDA graph on the env stream (call inside :meth:`stream_scope`). Warp is
         told the capture is external, so the physics launches that ``fn`` makes join the same graph."""
         import warp as wp
 
@@ -426,14 +426,14 @@ class WarpBatchEnv:
             ValueError: not on CUDA, or the physics is not captured in a graph.
             RuntimeError: (or any error of ``fn``) the capture failed; the env's state is unchanged.
         """
-        if not self.wp_device.is_cuda or self._graph is None:
+        if not self.can_record_steps:
             raise ValueError("capture_steps needs a CUDA device and a captured physics graph")
-        with self._scope():
+        with self.stream_scope():
             return self._record(fn)
 
     def replay(self, graph: torch.cuda.CUDAGraph) -> None:
         """Replay a graph recorded by :meth:`capture_steps`, ordered after the caller's queued work."""
-        with self._scope():
+        with self.stream_scope():
             graph.replay()
 
     def _step_body(self, action: torch.Tensor, active: torch.Tensor, physics: Callable[[], None]) -> StepOutput:

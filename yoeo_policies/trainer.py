@@ -553,6 +553,7 @@ class YOEORun(StagedRun):
         self.device = resolve_device(device)
         low, high = action_bounds(dataset, action_space)
         out_path = self.out_path
+        compiled_losses = config.compiles_losses_on(self.device)
         self.identity = {}
         tensors = None
         if out_path is not None:
@@ -564,7 +565,7 @@ class YOEORun(StagedRun):
             atomic_write_json(out_path / "train_config.json", {
                 "yoeo": config.to_dict(), "dataset_id": dataset.dataset_id, "env_id": self.env_id,
                 "device": str(self.device), "dataset_sha256": self.identity["dataset_sha256"],
-                "compiled_losses": config.compiles_losses_on(self.device),
+                "compiled_losses": compiled_losses,
             })
         seed_everything(config.seed)
         device = self.device
@@ -572,7 +573,7 @@ class YOEORun(StagedRun):
                                               gamma=config.gamma, truncation=config.truncation, device=device)
         self.learner: YOEOLearner = YOEOLearner(dataset.obs_dim, dataset.act_dim, config).to(device)
         self.learner.make_optimizers(capturable=should_capture(config.capture, device))
-        if config.compiles_losses_on(device):
+        if compiled_losses:
             self.learner.compile_losses()
         self.log = MetricsLog(out_path)
         self.report: dict[str, Any] = {}

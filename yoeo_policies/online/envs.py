@@ -260,7 +260,7 @@ def _capture_warp(env: Any) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
 def _restore_warp(env: Any, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
     batch = env.env
     dev = batch.device
-    with batch._scope():
+    with batch.stream_scope():
         for name in _WARP_STATE_FIELDS:
             batch.sim.data(name).copy_(tensors[f"warp.data.{name}"].to(dev))
         for name in batch.task.batched_model_fields:
