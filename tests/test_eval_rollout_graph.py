@@ -141,8 +141,9 @@ class HostReadingPolicy(LinearPolicy):
 @cuda
 def test_cuda_rollout_graph_matches_the_eager_loop() -> None:
     hopper = get_task("hopper")
-    actor = policies_from_learner(small_learner(11, 3), toy_dataset(11, np.full(3, -1.0), np.ones(3)), "Hopper-v5",
-                                  hopper.observation_space, hopper.action_space)[0].to("cuda")
+    # on CUDA the non-parametric policy built beside the actor uses the exact index (no faiss needed)
+    actor = policies_from_learner(small_learner(11, 3).to("cuda"), toy_dataset(11, np.full(3, -1.0), np.ones(3)),
+                                  "Hopper-v5", hopper.observation_space, hopper.action_space)[0]
     runs = {mode: evaluate(actor, "hopper", episodes=8, backend="warp", max_episode_steps=40, progress=False,
                            rollout_graph=mode) for mode in (None, False)}
     assert runs[None].config["rollout_graph"] and not runs[False].config["rollout_graph"]

@@ -7,11 +7,13 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 warp_only=${1:-"HalfCheetah-v5 Hopper-v5 Walker2d-v5"}
 with_gym=${2:-"AdroitHandDoor-v1 FrankaKitchen-v1 AdroitHandPen-v1 AdroitHandHammer-v1 AdroitHandRelocate-v1"}
 mkdir -p /tmp/warm; nvidia-smi --query-gpu=name --format=csv,noheader
-for t in $with_gym $warp_only; do
-  setsid nohup python docs/gpu-suite/warmup.py $t > /tmp/warm/$t.log 2>&1 < /dev/null &
+for t in $with_gym $warp_only; do  # (a warm-up started by an earlier call is not started again)
+  [ -e /tmp/warm/$t.log ] || setsid nohup python docs/gpu-suite/warmup.py $t > /tmp/warm/$t.log 2>&1 < /dev/null &
 done
-python bench/profile_training_step.py --tf32 on --steps 10 --json $OUT/prof.json > $OUT/prof.txt 2>&1
-grep -v Warn $OUT/prof.txt | tail -24; date +%T
+if [ -z "$NO_PROFILE" ]; then  # NO_PROFILE=1: the training profile ran in an earlier call
+  python bench/profile_training_step.py --tf32 on --steps 10 --json $OUT/prof.json > $OUT/prof.txt 2>&1
+  grep -v Warn $OUT/prof.txt | tail -24; date +%T
+fi
 row() { grep -E "^[A-Z][A-Za-z0-9]+-v[0-9]|graph_error" $1 | cut -c1-200; }
 for t in $warp_only; do
   while pgrep -f "warmup.py $t" > /dev/null; do sleep 1; done
