@@ -119,9 +119,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="warp rows with the env step captured as one CUDA graph (auto) and/or eager (off)")
     parser.add_argument("--fuse", nargs="+", default=["off"], choices=["off", "on"],
                         help="warp rows without and/or with the env step's torch work compiled (fuse_ops)")
-    parser.add_argument("--rollout-graph", nargs="+", default=["auto"], choices=["auto", "off"],
+    parser.add_argument("--rollout-graph", nargs="+", default=["off"], choices=["on", "off"],
                         help="warp rows with each whole loop step (policies, env step, bookkeeping) recorded as one "
-                             "CUDA graph (auto) and/or not (off)")
+                             "CUDA graph (on) and/or not (off, the default of evaluate() for now)")
     parser.add_argument("--physics-steps", type=int, default=200,
                         help="env steps of physics alone timed per task and number of worlds")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> None:
                     results = evaluate_many(policies, task, episodes=args.episodes, backend="warp",
                                             device=args.device, max_episode_steps=args.max_steps, progress=False,
                                             step_graph=None if mode == "auto" else False, fuse_ops=fuse == "on",
-                                            rollout_graph=None if loop == "auto" else False)
+                                            rollout_graph=loop == "on")
                     config = results[0].config
                     graphs = ("rollout graph" if config.get("rollout_graph")
                               else "step graph" if config.get("step_graph") else "")

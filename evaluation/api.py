@@ -183,10 +183,11 @@ def evaluate_many(
         fuse_ops: warp backend: compile the torch work of each env step and the rollout's per-step bookkeeping
             with ``torch.compile`` (fewer, fused kernels; see :class:`evaluation.warp_env.WarpBatchEnv`). Off by
             default.
-        rollout_graph: warp backend on CUDA: record each whole loop step (policies, env step, bookkeeping) as
-            one CUDA graph (default: when the env step is captured and every policy declares
-            ``cuda_graph_safe``, as yoeo-policies' do; ``True`` also for policies that do not declare it; falls
-            back to eager, with the reason in the result's config).
+        rollout_graph: warp backend on CUDA: ``True`` records each whole loop step (policies, env step,
+            bookkeeping) as one CUDA graph (for a policy that does not declare ``cuda_graph_safe``, as
+            yoeo-policies' do, you vouch that it makes no host reads); falls back to eager, with the reason in the
+            result's config. Default ``None``: off until the recorded loop has been checked on a GPU
+            (:data:`evaluation.warp_backend.RECORD_DECLARED_BY_DEFAULT`).
         warp_sizes: warp backend: contact/constraint buffer sizes (default: the task's).
         on_progress: called after every env step with the number of finished episodes of each
             policy (a list, in order); an exception it raises stops the evaluation and propagates

@@ -18,6 +18,12 @@ from evaluation.warp_env import WarpBatchEnv, compiled_if, overflow_names
 
 
 _SYNC_EVERY = 8
+#: Whether ``rollout_graph=None`` records the loop step of policies that declare themselves capturable. Off until
+#: the recorded loop has matched the eager loop on a GPU (the CUDA tests of ``tests/test_eval_rollout_graph.py``):
+#: on an H100 (2026-12-14) the first version let the buffers the graph reads its observations from be freed and
+#: reused by the host's every-8-step checks, which corrupted the first worlds' observations (fixed since, not yet
+#: run on a GPU).
+RECORD_DECLARED_BY_DEFAULT = False
 
 
 class WarpRollout:
@@ -31,11 +37,11 @@ class WarpRollout:
 
     ``rollout_graph``: on CUDA, record one whole loop step (every policy's call, the action screen,
     the env step and the bookkeeping) in one CUDA graph from the third step on, so that a step is
-    one launch. ``None`` (default) does so when the env step would be captured anyway and every
-    policy declares itself capturable (``cuda_graph_safe``, which yoeo-policies' policies do);
-    ``True`` also records policies that do not declare it (you vouch that they make no host reads
-    and keep no host-side state). A loop step that cannot be recorded runs eagerly and
-    :attr:`rollout_graph_error` says why.
+    one launch. ``True`` records it (for a policy that does not declare itself capturable with
+    ``cuda_graph_safe``, as yoeo-policies' policies do, you vouch that it makes no host reads and keeps
+    no host-side state). ``None`` (default) is off for now (:data:`RECORD_DECLARED_BY_DEFAULT`; it will
+    record declared policies once the recorded loop has been checked on a GPU). A loop step that cannot
+    be recorded runs eagerly and :attr:`rollout_graph_error` says why.
     """
 
     def __init__(
@@ -70,7 +76,8 @@ class WarpRollout:
             raise ValueError("rollout_graph=True needs a CUDA device, a captured physics graph and step_graph "
                              "not False")
         declared = all(p.graph_safe_on(self.env.device) for p in self.policies)
-        self._want_rollout_graph = cuda_step and (rollout_graph is True or (rollout_graph is None and declared))
+        self._want_rollout_graph = cuda_step and (
+            rollout_graph is True or (rollout_graph is None and declared and RECORD_DECLARED_BY_DEFAULT))
         self._actions = torch.zeros(self.env.nworld, task.act_dim, dtype=torch.float32, device=self.env.device)
         self.rollout_graph_error: str | None = None
         """Why the loop step could not be recorded in a CUDA graph (``None``: recorded, or not tried)."""
@@ -111,7 +118,7 @@ class WarpRollout:
         if self._first_obs is None:
             raise RuntimeError("call reset(seed) before run()")
         obs, obs_dict = self._first_obs, env.obs_dict
-        graph: torch.cuda.CUDAGraph | None = None
+        recorded: _RecordedLoopStep | None = None
         self.uses_rollout_graph = False
 
         bar = tqdm(total=env.max_episode_steps, unit="step", desc=task.env_id, disable=not progress,
@@ -131,10 +138,10 @@ class WarpRollout:
                     on_progress([n - int(a) for a in counts[:-1]])
                 if n_active == 0:
                     break
-            if graph is None and step == 2 and self._want_rollout_graph:
-                graph = self._record_loop_step(obs, obs_dict)
-            if graph is not None:
-                env.replay(graph)
+            if recorded is None and step == 2 and self._want_rollout_graph:
+                recorded = self._record_loop_step(obs, obs_dict)
+            if recorded is not None:
+                env.replay(recorded.graph)
             else:
                 # Before recording, one loop step runs on the env's stream, where the graph will be recorded, so
                 # that what the policies set up lazily per stream (e.g. cuBLAS workspaces) exists by then.
@@ -191,9 +198,10 @@ class WarpRollout:
                          active, env.t)
         return out
 
-    def _record_loop_step(self, obs: torch.Tensor, obs_dict: dict | None) -> torch.cuda.CUDAGraph | None:
+    def _record_loop_step(self, obs: torch.Tensor, obs_dict: dict | None) -> "_RecordedLoopStep | None":
         """A CUDA graph of :meth:`_loop_step` that reads the observations the previous replay left in
-        buffers of its own (filled with ``obs`` now); ``None`` when recording failed (the reason is kept)."""
+        buffers of its own (filled with ``obs`` now), with what keeps those buffers alive; ``None`` when
+        recording failed (the reason is kept)."""
         obs_in = obs.clone()
         dict_in = None if obs_dict is None else map_observation(obs_dict, torch.clone)
 
@@ -210,7 +218,19 @@ class WarpRollout:
             self.rollout_graph_error = f"{type(exc).__name__}: {exc}"
             return None
         self.uses_rollout_graph = True
-        return graph
+        return _RecordedLoopStep(graph, loop_step)
+
+
+class _RecordedLoopStep:
+    """A recorded loop step and the function it was recorded from.
+
+    A CUDA graph replays on fixed addresses but holds no reference to the tensors behind them: the function's
+    closure (the observation buffers the graph reads and writes) must live as long as the graph is replayed, or
+    the allocator hands their memory to other tensors while the graph keeps writing into it.
+    """
+
+    def __init__(self, graph: torch.cuda.CUDAGraph, step_fn: Callable[[], None]) -> None:
+        self.graph, self.step_fn = graph, step_fn
 
 
 def _copy_leaves(dst: dict, src: dict) -> None:

@@ -4,6 +4,8 @@ checks the loop's own buffers (observations in, observations out, Dict leaves) a
 
 from __future__ import annotations
 
+import weakref
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ import torch
 from evaluation import evaluate
 from evaluation.policy import PolicyAdapter
 from evaluation.tasks import get_task
-from evaluation.warp_backend import _SYNC_EVERY, WarpRollout
+from evaluation.warp_backend import _SYNC_EVERY, RECORD_DECLARED_BY_DEFAULT, WarpRollout
 from kitchen_support import tiny_policy
 from test_policies import ACTION_SPACE, OBS_SPACE, small_learner, toy_dataset
 from yoeo_policies.policies import BCPolicy, NonParametricPolicy, policies_from_learner
@@ -30,14 +32,21 @@ class LinearPolicy:
 
 
 class Replayer:
-    """Stands in for a CUDA graph on the CPU: replaying calls the recorded function again."""
+    """Stands in for a CUDA graph on the CPU: replaying calls the recorded function again.
+
+    Like a CUDA graph, it holds no reference to what it was recorded from (a real graph keeps writing to the
+    addresses of freed buffers, which the allocator has handed to other tensors meanwhile): a rollout that lets
+    the recorded function and its buffers go fails here.
+    """
 
     def __init__(self, fn) -> None:
-        self.fn, self.replays = fn, 0
+        self.fn, self.replays = weakref.ref(fn), 0
 
     def replay(self) -> None:
+        fn = self.fn()
+        assert fn is not None, "the recorded loop step (and the buffers it replays on) was freed while replayed"
         self.replays += 1
-        self.fn()
+        fn()
 
 
 def records_of(rollout: WarpRollout, seed: int = 2) -> list[list[tuple]]:
@@ -144,10 +153,15 @@ def test_cuda_rollout_graph_matches_the_eager_loop() -> None:
     # on CUDA the non-parametric policy built beside the actor uses the exact index (no faiss needed)
     actor = policies_from_learner(small_learner(11, 3).to("cuda"), toy_dataset(11, np.full(3, -1.0), np.ones(3)),
                                   "Hopper-v5", hopper.observation_space, hopper.action_space)[0]
+    # 40 steps span several of the host's every-8-step checks, and this untrained actor's hopper falls after 23-26
+    # steps. (On an H100 the first version's world 0 diverged after the first check and fell 2 steps later: its
+    # observation buffer had been freed and reused by the check.)
     runs = {mode: evaluate(actor, "hopper", episodes=8, backend="warp", max_episode_steps=40, progress=False,
-                           rollout_graph=mode) for mode in (None, False)}
-    assert runs[None].config["rollout_graph"] and not runs[False].config["rollout_graph"]
-    np.testing.assert_allclose([r.episode_return for r in runs[None].records],
+                           rollout_graph=mode) for mode in (True, False, None)}
+    assert runs[True].config["rollout_graph"] and not runs[False].config["rollout_graph"]
+    assert runs[None].config["rollout_graph"] is RECORD_DECLARED_BY_DEFAULT
+    assert [r.length for r in runs[True].records] == [r.length for r in runs[False].records]
+    np.testing.assert_allclose([r.episode_return for r in runs[True].records],
                                [r.episode_return for r in runs[False].records], rtol=1e-4)
     undeclared = evaluate(LinearPolicy(11, 3), "hopper", episodes=4, backend="warp", max_episode_steps=20,
                           progress=False)
@@ -162,7 +176,7 @@ def test_cuda_rollout_graph_matches_the_eager_loop() -> None:
 @cuda
 def test_cuda_policy_that_reads_the_host_falls_back_to_eager() -> None:
     result = evaluate(HostReadingPolicy(11, 3), "hopper", episodes=4, backend="warp", max_episode_steps=20,
-                      progress=False)
+                      progress=False, rollout_graph=True)
     assert not result.config["rollout_graph"] and result.config["rollout_graph_error"]
     assert all(r.length > 0 for r in result.records)
 

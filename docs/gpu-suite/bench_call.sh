@@ -17,7 +17,7 @@ fi
 row() { grep -E "^[A-Z][A-Za-z0-9]+-v[0-9]|graph_error" $1 | cut -c1-200; }
 for t in $warp_only; do
   while pgrep -f "warmup.py $t" > /dev/null; do sleep 1; done
-  python bench/bench_evaluation.py --policies trained --tasks $t --packed 1 4 16 --backends warp --physics-steps 30 \
+  python bench/bench_evaluation.py --policies trained --tasks $t --packed 1 4 16 --backends warp --physics-steps 30 --rollout-graph on off \
     --json $OUT/eval_$t.json > $OUT/eval_$t.txt 2>&1; row $OUT/eval_$t.txt; date +%T
 done
 while pgrep -f warmup.py > /dev/null; do sleep 1; done
