@@ -1,9 +1,12 @@
 # One device call of the benchmarks (after the wheels are installed into /tmp/site): compile every task's kernels in
 # parallel (background), profile the training step, then the warp rows of bench_evaluation.py for each task as soon
 # as its kernels are compiled, and finally the tasks whose gymnasium rows need all CPU cores free.
-# Results go to $OUT as they come (a call cut short still returns what it finished).
+# Results go to /tmp/bout, packed into $OUT/bench.tgz after every task (a call returns at most 8 files; one cut
+# short still returns what it finished).
 #   bash docs/gpu-suite/bench_call.sh "HalfCheetah-v5 Hopper-v5 Walker2d-v5" "AdroitHandDoor-v1 FrankaKitchen-v1"
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+R=/tmp/bout; mkdir -p $R
+pack() { tar czf $OUT/bench.tgz -C /tmp bout; }
 warp_only=${1:-"HalfCheetah-v5 Hopper-v5 Walker2d-v5"}
 with_gym=${2:-"AdroitHandDoor-v1 FrankaKitchen-v1 AdroitHandPen-v1 AdroitHandHammer-v1 AdroitHandRelocate-v1"}
 mkdir -p /tmp/warm; nvidia-smi --query-gpu=name --format=csv,noheader
@@ -11,18 +14,18 @@ for t in $with_gym $warp_only; do  # (a warm-up started by an earlier call is no
   [ -e /tmp/warm/$t.log ] || setsid nohup python docs/gpu-suite/warmup.py $t > /tmp/warm/$t.log 2>&1 < /dev/null &
 done
 if [ -z "$NO_PROFILE" ]; then  # NO_PROFILE=1: the training profile ran in an earlier call
-  python bench/profile_training_step.py --tf32 on --steps 10 --json $OUT/prof.json > $OUT/prof.txt 2>&1
-  grep -v Warn $OUT/prof.txt | tail -24; date +%T
+  python bench/profile_training_step.py --tf32 on --steps 10 --json $R/prof.json > $R/prof.txt 2>&1
+  grep -v Warn $R/prof.txt | tail -24; date +%T
 fi
 row() { grep -E "^[A-Z][A-Za-z0-9]+-v[0-9]|graph_error" $1 | cut -c1-200; }
 for t in $warp_only; do
   while pgrep -f "warmup.py $t" > /dev/null; do sleep 1; done
   python bench/bench_evaluation.py --policies trained --tasks $t --packed 1 4 16 --backends warp --physics-steps 30 --rollout-graph on off \
-    --json $OUT/eval_$t.json > $OUT/eval_$t.txt 2>&1; row $OUT/eval_$t.txt; date +%T
+    --json $R/eval_$t.json > $R/eval_$t.txt 2>&1; row $R/eval_$t.txt; pack; date +%T
 done
 while pgrep -f warmup.py > /dev/null; do sleep 1; done
 for t in $with_gym; do
-  python bench/bench_evaluation.py --policies trained --tasks $t --packed 1 4 16 --physics-steps 30 \
-    --json $OUT/eval_$t.json > $OUT/eval_$t.txt 2>&1; row $OUT/eval_$t.txt; date +%T
+  python bench/bench_evaluation.py --policies trained --tasks $t --packed 1 4 16 --physics-steps 30 --rollout-graph on off \
+    --json $R/eval_$t.json > $R/eval_$t.txt 2>&1; row $R/eval_$t.txt; pack; date +%T
 done
 cat /tmp/warm/*.log
