@@ -12,6 +12,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from test_cli_registry import hopper_checkpoint
 from yoeo_policies.algorithm import YOEOLearner
 from yoeo_policies.bc import BCConfig, BCLearner, save_bc_checkpoint
 from yoeo_policies.checkpoint import (
@@ -421,3 +422,95 @@ def test_cli_publish_slim_and_registry_size(full: Path, tmp_path: Path, isolated
     assert "budget 30,000,000 bytes (30 MB): within" in capsys.readouterr().out
     assert main(["publish", str(full), "--id", "yoeo/toy", "--slim-modules", "actor"]) == 2
     assert "pass --slim with it" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------ float16 storage
+
+
+def test_a_float16_slim_copy_is_half_the_size_and_loads_the_rounded_weights(full: Path, tmp_path: Path,
+                                                                            dataset: EpisodeDataset) -> None:
+    half = slim_checkpoint(full, tmp_path / "half", storage_dtype="float16")
+    single = slim_checkpoint(full, tmp_path / "single")
+    config = read_config(half)
+    assert config["storage_dtype"] == "float16" and "storage_dtype" not in read_config(single)
+    assert checkpoint_contents(config, half).storage_dtype == "float16"
+    stored = load_file(half / MODEL_FILE)
+    assert {t.dtype for t in stored.values()} == {torch.float16}
+    single_bytes = sum(t.nbytes for t in load_file(single / MODEL_FILE).values())
+    assert 2 * sum(t.nbytes for t in stored.values()) == single_bytes
+    assert (half / MODEL_FILE).stat().st_size < (single / MODEL_FILE).stat().st_size
+
+    source, _ = load_checkpoint(full)
+    loaded, _ = load_checkpoint(half)
+    for name in SLIM_MODULES:
+        for (key, want), got in zip(getattr(source, name).state_dict().items(),
+                                    getattr(loaded, name).state_dict().values()):
+            assert got.dtype == torch.float32, key
+            assert torch.equal(got, want.to(torch.float16).float()), key
+    obs = observations()
+    rounded = ActorPolicy.from_pretrained(half).act(obs)
+    exact = ActorPolicy.from_pretrained(full).act(obs)
+    assert np.abs(rounded - exact).max() < 5e-3 and not np.array_equal(rounded, exact)
+    assert NonParametricPolicy.from_pretrained(half, dataset=dataset, index="exact").act(obs).shape == exact.shape
+    # a float16 source copied back to float32 says float32: its tensors are float32 now (still rounded)
+    back = slim_checkpoint(half, tmp_path / "back")
+    assert "storage_dtype" not in read_config(back)
+    assert np.array_equal(ActorPolicy.from_pretrained(back).act(obs), rounded)
+
+
+def test_float16_storage_refuses_what_it_cannot_hold_and_what_was_altered(full: Path, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="storage_dtype must be one of float32, float16, got 'bfloat16'"):
+        slim_checkpoint(full, tmp_path / "bf", storage_dtype="bfloat16")
+    learner, metadata = load_checkpoint(full)
+    with torch.no_grad():
+        learner.q.net.layers[0].weight[0, 0, 0] = 1e6
+    big = save_checkpoint(tmp_path / "big", learner, metadata)
+    with pytest.raises(ValueError, match=r"q\.net\.layers\.0\.weight holds values up to 1e\+06 .* beyond float16"):
+        slim_checkpoint(big, tmp_path / "big-half", storage_dtype="float16")
+    assert not (tmp_path / "big-half").exists()
+
+    half = slim_checkpoint(full, tmp_path / "half", storage_dtype="float16")
+    edit_config(half, lambda c: c.pop("storage_dtype"))
+    with pytest.raises(CheckpointError, match="holds tensors that are not float32, the storage dtype its config"):
+        load_checkpoint(half)
+    edit_config(half, lambda c: c.update(storage_dtype="float8"))
+    with pytest.raises(CheckpointError, match="records storage_dtype 'float8'; known: float32, float16"):
+        load_checkpoint(half)
+
+
+def test_publish_stores_float16_and_the_cli_scores_the_copy_it_publishes(full: Path, tmp_path: Path,
+                                                                        isolated: Path, capsys) -> None:
+    registry = Registry(isolated)
+    with pytest.raises(ValueError, match="pass slim=True with it"):
+        registry.publish(full, "yoeo/toy-half", storage_dtype="float16")
+    entry = registry.publish(full, "yoeo/toy-half", slim=True, storage_dtype="float16")
+    assert entry.contents["storage_dtype"] == "float16" and entry.slim
+    assert "stored as float16" in entry.model_card.read_text()
+    assert read_config(entry.path)["full_checkpoint"]["files"] == read_config(full)["files"]
+    # a float16 slim revision republished as float16 is copied unchanged; asked for float32 it is converted
+    again = registry.publish(entry.path, "yoeo/toy-half", slim=True, storage_dtype="float16")
+    assert (again.path / MODEL_FILE).read_bytes() == (entry.path / MODEL_FILE).read_bytes()
+    assert registry.publish(entry.path, "yoeo/toy-half", slim=True).contents["storage_dtype"] == "float32"
+
+    hopper = hopper_checkpoint(tmp_path / "hopper" / "checkpoint")
+    results = tmp_path / "eval.json"
+    results.write_text("{}")
+    assert main(["publish", str(hopper), "--id", "yoeo/h", "--slim", "--storage-dtype", "float16",
+                 "--results", str(results)]) == 2
+    assert "use --evaluate, which scores the copy it publishes" in capsys.readouterr().err
+    assert main(["publish", str(hopper), "--id", "yoeo/h", "--storage-dtype", "float16"]) == 2
+    assert "pass --slim with it" in capsys.readouterr().err
+    assert main(["publish", str(hopper), "--id", "yoeo/h", "--slim", "--storage-dtype", "float16", "--evaluate",
+                 "--episodes", "2", "--backend", "gymnasium"]) == 0
+    capsys.readouterr()
+    published = registry.resolve("yoeo/h")
+    assert published.contents["storage_dtype"] == "float16"
+    assert read_config(published.path)["full_checkpoint"]["path"].endswith("hopper/checkpoint")
+    scored = published.read_eval_results()
+    assert scored["checkpoint_files"] == read_config(published.path)["files"]
+    import evaluation
+
+    rerun = evaluation.evaluate(load_policy("yoeo/h", kind="actor"), "Hopper-v5", episodes=2, backend="gymnasium")
+    full_run = evaluation.evaluate(ActorPolicy.from_pretrained(hopper), "Hopper-v5", episodes=2, backend="gymnasium")
+    assert [e["return"] for e in scored["episodes"]] == [r.episode_return for r in rerun.records]
+    assert [r.episode_return for r in rerun.records] != [r.episode_return for r in full_run.records]

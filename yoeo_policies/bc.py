@@ -43,6 +43,7 @@ from .checkpoint import (
     metadata_from_config,
     optimizer_payload,
     read_config,
+    read_model_tensors,
     read_tensors,
     restore_optimizers,
     write_checkpoint,
@@ -451,7 +452,7 @@ def load_bc_checkpoint(
         obs_dim, act_dim = int(config["dims"]["obs_dim"]), int(config["dims"]["act_dim"])
     except (ValueError, TypeError, KeyError) as exc:
         raise CheckpointError(f"{directory / CONFIG_FILE} has an invalid configuration: {exc}") from exc
-    tensors = read_tensors(directory, MODEL_FILE, config["files"])
+    tensors = read_model_tensors(directory, config)
     stray = sorted(key for key in tensors if not key.startswith(f"{_PREFIX}."))
     if stray:
         raise CheckpointError(f"{directory / MODEL_FILE} holds tensors of no known network: {stray[:5]}")

@@ -82,6 +82,9 @@ _HOW_TO_LOAD = {
           "(kind 'auto' or 'bc')",
 }
 _SAFETENSORS_METADATA = {"format": "pt", "producer": FORMAT_NAME}
+#: How a checkpoint may store its network tensors (``config.json`` ``"storage_dtype"``; absent: float32). A float16
+#: slim copy (:func:`slim_checkpoint`) is half the size; loading casts the tensors back to float32.
+STORAGE_DTYPES: dict[str, torch.dtype] = {"float32": torch.float32, "float16": torch.float16}
 
 
 class CheckpointError(RuntimeError):
@@ -563,6 +566,7 @@ class CheckpointContents:
         optimizer_state: it has ``optimizer.safetensors`` (it can resume training).
         full_checkpoint: for a checkpoint made by :func:`slim_checkpoint`, where the full one was and the
             checksums of its files; else ``None``.
+        storage_dtype: the dtype of the stored network tensors (:data:`STORAGE_DTYPES`).
     """
 
     algorithm: str
@@ -570,6 +574,7 @@ class CheckpointContents:
     omitted: tuple[str, ...]
     optimizer_state: bool
     full_checkpoint: dict[str, Any] | None
+    storage_dtype: str = "float32"
 
     @property
     def slim(self) -> bool:
@@ -580,7 +585,7 @@ class CheckpointContents:
         """The ``contents`` entry of a registry manifest."""
         return {"slim": self.slim, "algorithm": self.algorithm, "modules": list(self.modules),
                 "omitted": list(self.omitted), "optimizer_state": self.optimizer_state,
-                "full_checkpoint": self.full_checkpoint}
+                "full_checkpoint": self.full_checkpoint, "storage_dtype": self.storage_dtype}
 
 
 def checkpoint_contents(config: Mapping[str, Any], directory: str | os.PathLike[str] | None = None
@@ -588,7 +593,7 @@ def checkpoint_contents(config: Mapping[str, Any], directory: str | os.PathLike[
     """What a checked ``config.json`` (see :func:`read_config`) says its checkpoint holds.
 
     Raises:
-        CheckpointError: an unknown algorithm or a malformed ``"modules"`` entry.
+        CheckpointError: an unknown algorithm, a malformed ``"modules"`` entry or an unknown storage dtype.
     """
     algorithm = checkpoint_algorithm(config)
     files = config.get("files") if isinstance(config.get("files"), Mapping) else {}
@@ -599,7 +604,8 @@ def checkpoint_contents(config: Mapping[str, Any], directory: str | os.PathLike[
         omitted = tuple(name for name in MODULES if name not in modules)
     else:
         modules, omitted = ("policy",), ()
-    return CheckpointContents(algorithm, modules, omitted, OPTIMIZER_FILE in files, full)
+    return CheckpointContents(algorithm, modules, omitted, OPTIMIZER_FILE in files, full,
+                              storage_dtype(config, directory))
 
 
 def read_metadata(directory: str | os.PathLike[str]) -> CheckpointMetadata:
@@ -643,6 +649,35 @@ def read_tensors(directory: Path, name: str, files: Mapping[str, Any]) -> dict[s
         return safetensors_load(data)
     except Exception as exc:  # safetensors raises its own error types for malformed headers
         raise CheckpointError(f"{path} is not a readable safetensors file: {exc}") from exc
+
+
+def storage_dtype(config: Mapping[str, Any], directory: str | os.PathLike[str] | None = None) -> str:
+    """The dtype the checkpoint stores its network tensors in (``"float32"`` when ``config.json`` records none).
+
+    Raises:
+        CheckpointError: a recorded value that is not one of :data:`STORAGE_DTYPES`.
+    """
+    value = config.get("storage_dtype", "float32")
+    if value not in STORAGE_DTYPES:
+        where = f"{Path(directory) / CONFIG_FILE} records" if directory is not None else "got"
+        raise CheckpointError(f"{where} storage_dtype {value!r}; known: {', '.join(STORAGE_DTYPES)}")
+    return value
+
+
+def read_model_tensors(directory: Path, config: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+    """The tensors of ``model.safetensors`` (checksum verified), each of the storage dtype ``config.json`` records.
+
+    Raises:
+        CheckpointError: a damaged file, or a floating tensor of another dtype than the recorded one.
+    """
+    tensors = read_tensors(directory, MODEL_FILE, config["files"])
+    expected = storage_dtype(config, directory)
+    wrong = sorted(f"{k} ({str(v.dtype).removeprefix('torch.')})" for k, v in tensors.items()
+                   if v.is_floating_point() and v.dtype != STORAGE_DTYPES[expected])
+    if wrong:
+        raise CheckpointError(f"{directory / MODEL_FILE} holds tensors that are not {expected}, the storage dtype its "
+                              f"{CONFIG_FILE} records: {wrong[:5]}; the checkpoint is altered")
+    return tensors
 
 
 def load_module_state(module: torch.nn.Module, prefix: str, tensors: Mapping[str, torch.Tensor], path: Path) -> None:
@@ -747,7 +782,7 @@ def load_checkpoint(
         missing = next(name for name in MODULES if name not in modules)
         raise MissingModuleError(directory, missing, modules, full,
                                  "resuming training (load_checkpoint(load_optimizer=True))")
-    tensors = read_tensors(directory, MODEL_FILE, config["files"])
+    tensors = read_model_tensors(directory, config)
     learner = YOEOLearner(obs_dim, act_dim, yoeo_config)
     stray = sorted(k for k in tensors if k.split(".", 1)[0] not in MODULES)
     if stray:
@@ -771,6 +806,20 @@ def load_checkpoint(
 # --------------------------------------------------------------------------------------------------- slim copies
 
 
+def _stored_as(tensors: Mapping[str, torch.Tensor], dtype: str, source: Path) -> dict[str, torch.Tensor]:
+    """The floating tensors cast to ``dtype`` (contiguous, on the CPU); refuses values the cast would make infinite."""
+    target = STORAGE_DTYPES[dtype]
+    out: dict[str, torch.Tensor] = {}
+    for key, value in tensors.items():
+        cast = value.to(target).contiguous() if value.is_floating_point() else value
+        if value.is_floating_point() and bool((torch.isinf(cast) & torch.isfinite(value)).any()):
+            largest = float(value[torch.isfinite(value)].abs().max())
+            raise ValueError(f"{source / MODEL_FILE}: {key} holds values up to {largest:.6g} in magnitude, beyond "
+                             f"{dtype}'s range ({torch.finfo(target).max:.6g}); keep it as float32")
+        out[key] = cast
+    return out
+
+
 def _display_path(path: Path) -> str:
     """An absolute path with the home directory written as ``~`` (no user's machine path in shipped files)."""
     resolved = path.resolve()
@@ -784,29 +833,36 @@ def slim_checkpoint(
     source: str | os.PathLike[str],
     destination: str | os.PathLike[str],
     modules: Sequence[str] | None = None,
+    storage_dtype: str = "float32",
 ) -> Path:
     """Write a slim copy of a checkpoint: only the networks its policies need, no optimiser state, atomically.
 
     For a YOEO checkpoint the copy holds ``modules`` (default :data:`SLIM_MODULES`: ``q`` for the non-parametric
-    policy and the critic's Q values, ``actor`` for the actor policy), bit for bit as in the source, and leaves out
-    ``value`` and ``value_target``. A behaviour-cloning checkpoint holds one network, which is kept; only its
-    optimiser state (if any) is left out. ``config.json`` keeps every entry of the source, records the networks
-    under ``"modules"`` (YOEO) and, under ``"full_checkpoint"``, the source's path (home as ``~``), the sha256 and
-    size of its files and its package versions. A slim source keeps the full checkpoint it records.
+    policy and the critic's Q values, ``actor`` for the actor policy) and leaves out ``value`` and
+    ``value_target``. A behaviour-cloning checkpoint holds one network, which is kept; only its optimiser state (if
+    any) is left out. ``config.json`` keeps every entry of the source, records the networks under ``"modules"``
+    (YOEO) and, under ``"full_checkpoint"``, the source's path (home as ``~``), the sha256 and size of its files
+    and its package versions. A slim source keeps the full checkpoint it records.
 
     Args:
         source: a checkpoint directory, or a training output directory holding ``checkpoint/``.
         destination: the new checkpoint directory (an existing checkpoint there is replaced, any other non-empty
             directory is refused); not the source.
         modules: YOEO only: the networks to keep, a non-empty subset of :data:`SLIM_MODULES`.
+        storage_dtype: ``"float32"`` keeps the tensors bit for bit; ``"float16"`` rounds them to half precision
+            (half the size; recorded as ``"storage_dtype"``, loaded back as float32). The rounding moves a policy's
+            actions slightly (the non-parametric policy may pick another candidate): score the copy, not the source.
 
     Returns:
         the destination, verified to load.
 
     Raises:
         CheckpointError: the source is missing, damaged or lacks a requested network.
-        ValueError: unknown or non-slim ``modules``, ``modules`` for a BC checkpoint, or destination = source.
+        ValueError: unknown or non-slim ``modules``, ``modules`` for a BC checkpoint, destination = source, an
+            unknown ``storage_dtype``, or a tensor with values beyond float16's range.
     """
+    if storage_dtype not in STORAGE_DTYPES:
+        raise ValueError(f"storage_dtype must be one of {', '.join(STORAGE_DTYPES)}, got {storage_dtype!r}")
     source = Path(source)
     if (source / "checkpoint").is_dir() and not (source / CONFIG_FILE).is_file():
         source = source / "checkpoint"
@@ -835,14 +891,17 @@ def slim_checkpoint(
 
         load_bc_checkpoint(source)
         keep = ()
-    tensors = read_tensors(source, MODEL_FILE, config["files"])
+    tensors = read_model_tensors(source, config)
     if algorithm == "yoeo":
         tensors = {key: value for key, value in tensors.items() if key.split(".", 1)[0] in keep}
+    tensors = _stored_as(tensors, storage_dtype, source)
     full = config.get("full_checkpoint")
     if not isinstance(full, Mapping):
         full = {"path": _display_path(source), "files": config["files"], "versions": config.get("versions")}
     entries = {key: value for key, value in config.items()
-               if key not in ("format", "versions", "optimizer", "files")}
+               if key not in ("format", "versions", "optimizer", "files", "storage_dtype")}
+    if storage_dtype != "float32":
+        entries["storage_dtype"] = storage_dtype
     entries["full_checkpoint"] = dict(full)
     if algorithm == "yoeo":
         entries["modules"] = list(keep)

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
@@ -114,7 +116,7 @@ def _slim_modules(text: str | None) -> list[str] | None:
 
 def cmd_publish(args: argparse.Namespace) -> int:
     """Publish a checkpoint (optionally evaluated first, or with a results file) as a new registry revision."""
-    from .registry import Registry, default_policy_kind, default_registry_dir, load_policy, parse_policy_id
+    from .registry import Registry, default_registry_dir, parse_policy_id
 
     policy_id = parse_policy_id(args.policy_id)
     if args.evaluate and args.results:
@@ -124,10 +126,28 @@ def cmd_publish(args: argparse.Namespace) -> int:
     if args.slim_modules is not None and not args.slim:
         raise ValueError("--slim-modules chooses the networks of a slim revision; pass --slim with it")
     modules = _slim_modules(args.slim_modules)
+    if args.storage_dtype != "float32" and not args.slim:
+        raise ValueError(f"--storage-dtype {args.storage_dtype} stores a slim revision; pass --slim with it")
+    if args.storage_dtype != "float32" and args.results:
+        raise ValueError(f"--results holds scores of the checkpoint's float32 weights, which do not hold for its "
+                         f"{args.storage_dtype} copy; use --evaluate, which scores the copy it publishes")
     registry = Registry(args.registry or default_registry_dir())
     directory = Path(args.directory)
     if not directory.is_dir():
         raise FileNotFoundError(f"no checkpoint directory {directory}")
+    with contextlib.ExitStack() as stack:
+        if args.storage_dtype != "float32":  # the rounded copy is what gets scored and published
+            from .checkpoint import slim_checkpoint
+
+            copy = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="yoeo-publish-"))) / "checkpoint"
+            directory = slim_checkpoint(directory, copy, modules=modules, storage_dtype=args.storage_dtype)
+        return _publish(args, registry, directory, policy_id, modules)
+
+
+def _publish(args: argparse.Namespace, registry: Any, directory: Path, policy_id: Any,
+             modules: list[str] | None) -> int:
+    from .registry import default_policy_kind, load_policy
+
     kind = args.policy_kind
     results: Any = None
     if args.evaluate:
@@ -152,7 +172,7 @@ def cmd_publish(args: argparse.Namespace) -> int:
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path} is not valid JSON: {exc}") from exc
     entry = registry.publish(directory, policy_id, results, revision=args.revision, policy_kind=kind,
-                             slim=args.slim, modules=modules)
+                             slim=args.slim, modules=modules, storage_dtype=args.storage_dtype)
     print(f"published {entry.id} in {registry.root}: {entry.path}")
     if entry.contents is not None:
         held = ", ".join(entry.contents.get("modules") or [])
@@ -213,4 +233,7 @@ def add_commands(subparsers: Any) -> None:
     p.add_argument("--slim-modules", default=None,
                    help="with --slim, for YOEO: comma-separated networks to keep, among q and actor (default "
                         "q,actor; 'actor' for an actor-only revision)")
+    p.add_argument("--storage-dtype", default="float32", choices=["float32", "float16"],
+                   help="with --slim: float16 stores the networks in half precision (half the size, loaded as "
+                        "float32); --evaluate then scores the float16 copy that is published")
     p.set_defaults(func=_guarded(cmd_publish))

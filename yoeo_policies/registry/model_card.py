@@ -299,6 +299,9 @@ def contents_lines(contents: CheckpointContents) -> list[str]:
                      + (", the actor policy" if "actor" in contents.omitted else "")
                      + (", the non-parametric policy, Q values" if "q" in contents.omitted else "")
                      + ") raises `MissingModuleError`.")
+    if contents.storage_dtype != "float32":
+        lines += ["", f"The network tensors are stored as {contents.storage_dtype} (half the size of float32) and "
+                      "loaded as float32."]
     full = contents.full_checkpoint
     if full and full.get("path"):
         model = (full.get("files") or {}).get("model.safetensors") or {}

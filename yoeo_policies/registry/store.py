@@ -43,6 +43,7 @@ from ..bc import load_bc_checkpoint
 from ..checkpoint import (
     CONFIG_FILE,
     SLIM_MODULES,
+    STORAGE_DTYPES,
     CheckpointError,
     checkpoint_algorithm,
     checkpoint_contents,
@@ -51,6 +52,7 @@ from ..checkpoint import (
     read_config,
     slim_checkpoint,
 )
+from ..checkpoint import storage_dtype as checkpoint_storage_dtype  # (publish's own argument has the plain name)
 from .errors import (
     PolicyNotFoundError,
     ReadOnlyRegistryError,
@@ -512,6 +514,7 @@ class Registry:
         derived_from: str | None = None,
         slim: bool = False,
         modules: Sequence[str] | None = None,
+        storage_dtype: str = "float32",
         card_notes: Sequence[str] = (),
     ) -> RegistryEntry:
         """Publish a checkpoint as a new revision, atomically.
@@ -533,6 +536,9 @@ class Registry:
                 shipped registry holds slim revisions.
             modules: with ``slim``, for YOEO: the networks to keep, a non-empty subset of ``("q", "actor")``
                 (``["actor"]`` for an actor-only revision).
+            storage_dtype: with ``slim``: ``"float16"`` stores the tensors in half precision (half the size, loaded
+                as float32; see :func:`~yoeo_policies.checkpoint.slim_checkpoint`). ``eval_results`` must then be
+                scores of the float16 weights (``yoeo publish --evaluate`` scores the copy it publishes).
             card_notes: Markdown lines the model card shows after its evaluation section (e.g. results of other
                 seeds); a revision made later by :meth:`attach_results` does not carry them.
 
@@ -564,6 +570,11 @@ class Registry:
         policy_kind = _kind_for(algorithm, policy_kind, source)
         if modules is not None and not slim:
             raise ValueError("modules= chooses the networks of a slim revision; pass slim=True with it")
+        if storage_dtype not in STORAGE_DTYPES:
+            raise ValueError(f"storage_dtype must be one of {', '.join(STORAGE_DTYPES)}, got {storage_dtype!r}")
+        if storage_dtype != "float32" and not slim:
+            raise ValueError(f"storage_dtype={storage_dtype!r} stores a slim revision in {storage_dtype}; pass "
+                             "slim=True with it")
         if modules is not None and algorithm != "yoeo":
             raise ValueError(f"{source} is a behaviour-cloning checkpoint with one network; modules= applies to "
                              "YOEO checkpoints only")
@@ -584,6 +595,8 @@ class Registry:
             _check_kind_fits(policy_kind, keep if slim else held, source, slim and not copy_as_is)
         elif slim:
             copy_as_is = contents.slim
+        if slim:  # a slim source already in the asked storage dtype is published unchanged
+            copy_as_is = copy_as_is and checkpoint_storage_dtype(config, source) == storage_dtype
         payload = None if eval_results is None else eval_results_payload(eval_results, config.get("env_id"))
 
         policy_dir = self._policy_dir(pid)
@@ -606,7 +619,8 @@ class Registry:
                         _copy_durably(source / name, staging / name)
                     _checkpoint_files(staging)
                 else:
-                    slim_checkpoint(source, staging, modules=keep if algorithm == "yoeo" else None)
+                    slim_checkpoint(source, staging, modules=keep if algorithm == "yoeo" else None,
+                                    storage_dtype=storage_dtype)
                     config, _ = _checkpoint_files(staging)
                 _verify_loadable(staging, algorithm)
                 if payload is not None:
