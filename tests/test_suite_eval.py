@@ -112,6 +112,9 @@ def test_a_slim_copy_of_an_evaluated_checkpoint_keeps_its_evaluations(suite, tmp
     assert is_current(payload, options, _evaluated_files(slim_config))
     other = json.loads((out / RUNS[1] / "checkpoint" / "config.json").read_text())
     assert not is_current(payload, options, _evaluated_files(other))
+    # a float16 copy rounds the weights: the full checkpoint's scores do not hold for it
+    half = slim_checkpoint(out / RUNS[0] / "checkpoint", tmp_path / "half", storage_dtype="float16")
+    assert not is_current(payload, options, _evaluated_files(json.loads((half / "config.json").read_text())))
 
 
 def test_report_aggregates_seeds_next_to_the_paper(suite, tmp_path, capsys):

@@ -153,6 +153,22 @@ def test_a_stopped_and_resumed_bc_run_ends_bit_for_bit(bandit, tmp_path):
     assert all(torch.equal(ours[k], theirs[k]) for k in theirs)
 
 
+def test_a_run_resumed_with_no_stage2_steps_left_finishes_without_evaluating_y_again(bandit, tmp_path,
+                                                                                      monkeypatch):
+    out = tmp_path / "split"
+    _yoeo(bandit, out, tiny_yoeo(), stop_after_steps=STEPS + 5)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("stage 2's Y table was built for a stage with no steps left")
+
+    monkeypatch.setattr(YOEORun, "_step_fn", lambda self, stage: refuse())
+    config = tiny_yoeo()
+    config.action_value.steps = 5  # what the stopped run has done (yoeo train --resume --q-steps 5)
+    final = _yoeo(bandit, out, config, resume=True)
+    assert final.finished and final.steps == {"stage1": STEPS, "stage2": 5}
+    assert (out / "checkpoint" / "model.safetensors").is_file()
+
+
 def test_steps_may_be_raised_on_resume(bandit, tmp_path):
     straight = _bc(bandit, tmp_path / "straight", tiny_bc(30))
     out = tmp_path / "split"

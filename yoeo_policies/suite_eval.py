@@ -195,9 +195,12 @@ def _checkpoint_files(config: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _evaluated_files(config: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """The checkpoint file sets whose evaluations hold for this checkpoint: its own files and, for a slim copy
-    (its networks bit for bit those of the full checkpoint it records), the full checkpoint's files."""
+    """The checkpoint file sets whose evaluations hold for this checkpoint: its own files and, for a float32 slim
+    copy (its networks bit for bit those of the full checkpoint it records), the full checkpoint's files. A
+    float16 copy's rounded weights are scored on their own."""
     full = (config.get("full_checkpoint") or {}).get("files")
+    if config.get("storage_dtype", "float32") != "float32":
+        full = None
     return [_checkpoint_files(config)] + ([json.loads(json.dumps(full))] if full else [])
 
 

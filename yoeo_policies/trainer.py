@@ -181,6 +181,13 @@ def cuda_matmul_tf32(enabled: bool) -> Iterator[None]:
         torch.backends.cuda.matmul.allow_tf32 = previous
 
 
+def _no_step_left(stage: str) -> StepFn:
+    """The step of a stage that has made all its steps (it is never called)."""
+    def step() -> dict[str, torch.Tensor]:
+        raise RuntimeError(f"{stage} has no steps left")
+    return step
+
+
 class StageRunner:
     """One training stage: ``steps`` updates of ``step_fn``, advanced in chunks by :meth:`advance`.
 
@@ -387,9 +394,12 @@ class StagedRun:
 
     def _start_stage(self) -> None:
         stage = self.stage
+        total, done = self._total(stage), self.steps_by_stage[stage]
+        # a stage resumed with no steps left needs no step (YOEO's stage-2 step evaluates Y over the dataset)
+        step_fn = self._step_fn(stage) if done < total else _no_step_left(stage)
         self.runner: StageRunner | None = StageRunner(
-            stage, self._step_fn(stage), self._total(stage), self.config, self.device, self.log,
-            steps_done=self.steps_by_stage[stage], seconds=self.timings[f"{stage}_seconds"], progress=self.progress)
+            stage, step_fn, total, self.config, self.device, self.log,
+            steps_done=done, seconds=self.timings[f"{stage}_seconds"], progress=self.progress)
 
     def _total(self, stage: str) -> int:
         return int(field_value(self.config.to_dict(), self.step_fields[stage]))
