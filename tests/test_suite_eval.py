@@ -217,3 +217,51 @@ def test_bad_input_is_refused_clearly(suite, tmp_path, capsys):
         assert "suite.json is missing" in capsys.readouterr().err
     assert main(["suite-evaluate", str(out), "--runs", "nope"]) == 2
     assert "unknown suite run" in capsys.readouterr().err
+
+
+def test_float16_copies_are_evaluated_and_published_as_they_ship(suite, data, tmp_path, capsys):
+    from yoeo_policies.checkpoint import read_config
+    from yoeo_policies.registry import Registry
+    from yoeo_policies.suite_eval import read_suite
+    from yoeo_policies.suite_publish import publish_suite
+
+    out, _ = suite
+    with pytest.raises(SuiteEvalError, match="pass slim=True"):
+        publish_suite(out, tmp_path / "r", storage_dtype="float16")
+    with pytest.raises(SuiteEvalError, match="no run has evaluation results of its float16 copy.*--storage-dtype"):
+        publish_suite(out, tmp_path / "r", slim=True, storage_dtype="float16")
+    result = evaluate_suite(out, storage_dtype="float16", **EVAL)
+    assert [p.status for p in result.policies] == ["evaluated"] * 6
+    for run in RUNS:
+        copy = read_config(out / run / "checkpoint-float16")
+        assert copy["storage_dtype"] == "float16"
+        assert copy["full_checkpoint"]["files"] == read_config(out / run / "checkpoint")["files"]
+    half = read_eval(out / RUNS[0] / "eval-float16" / "actor.json")
+    single = read_eval(out / RUNS[0] / "eval" / "actor.json")
+    assert half["suite_eval"]["checkpoint_files"] == read_config(out / RUNS[0] / "checkpoint-float16")["files"]
+    assert half["suite_eval"]["checkpoint_files"] != single["suite_eval"]["checkpoint_files"]
+    assert {p.status for p in evaluate_suite(out, storage_dtype="float16", **EVAL).policies} == {"skipped"}
+
+    # a copy that no longer matches its run's checkpoint is cut again
+    run = next(r for r in read_suite(out, "float16") if r.name == RUNS[2])
+    config_path = run.checkpoint_dir / "config.json"
+    stale = json.loads(config_path.read_text())
+    stale["full_checkpoint"]["files"] = {}
+    config_path.write_text(json.dumps(stale))
+    run.cut_copy()
+    trained = read_config(out / RUNS[2] / "checkpoint")["files"]
+    assert read_config(run.checkpoint_dir)["full_checkpoint"]["files"] == trained
+
+    registry = tmp_path / "registry"
+    assert main(["suite-publish", str(out), "--registry", str(registry), "--slim", "--storage-dtype", "float16"]) == 0
+    capsys.readouterr()
+    entry = Registry(registry).resolve("yoeo/hopper-medium-tiny-gen")
+    assert entry.contents["storage_dtype"] == "float16"
+    published = entry.read_eval_results()
+    assert published["suite"]["storage_dtype"] == "float16"
+    assert published["summary"] == read_eval(out / RUNS[0] / "eval-float16" / "nonparametric.json")["summary"]
+    obs = np.stack([ep.observations[0] for ep in data.episodes])
+    np.testing.assert_array_equal(load_policy("yoeo/hopper-medium-tiny-gen", kind="actor", registry_dir=registry)
+                                  .act(obs), ActorPolicy.from_pretrained(out / RUNS[0] / "checkpoint-float16").act(obs))
+    with pytest.raises(SuiteEvalError, match="storage dtype must be one of float32, float16"):
+        read_suite(out, "bfloat16")

@@ -29,6 +29,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", action="append", default=[], metavar="OLD=NEW",
                    help="load dataset spec NEW where the plan recorded OLD (repeatable), e.g. a pack moved elsewhere")
     p.add_argument("--num-envs", type=int, default=None, help="gymnasium backend: sub-environments")
+    p.add_argument("--storage-dtype", default="float32", choices=["float32", "float16"],
+                   help="float16: evaluate each run's float16 slim copy (cut into OUT/<run>/checkpoint-float16, "
+                        "results in eval-float16/), for suite-publish --slim --storage-dtype float16")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_suite_evaluate)
 
@@ -52,6 +55,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--org", default="yoeo", help="organisation part of the ids (default yoeo)")
     p.add_argument("--slim", action="store_true", help="publish slim checkpoints (no value ensemble/optimiser state)")
     p.add_argument("--runs", nargs="+", default=None, metavar="NAME", help="only these runs")
+    p.add_argument("--storage-dtype", default="float32", choices=["float32", "float16"],
+                   help="with --slim: float16 publishes each run's float16 copy (half the size) with that copy's "
+                        "own evaluations (yoeo suite-evaluate --storage-dtype float16)")
     p.set_defaults(func=cmd_suite_publish)
 
 
@@ -71,10 +77,11 @@ def cmd_suite_evaluate(args: argparse.Namespace) -> int:
     result = evaluate_suite(args.out, episodes=args.episodes, backend=args.backend, device=args.device,
                             seed=args.seed, runs=args.runs, force=args.force, max_episode_steps=args.max_episode_steps,
                             dataset_overrides=_overrides(args.dataset), num_envs=args.num_envs,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress, storage_dtype=args.storage_dtype)
     print(result.table())
+    where = "eval" if args.storage_dtype == "float32" else f"eval-{args.storage_dtype}"
     print(f"{len(result.evaluated)} evaluated, {len(result.skipped)} already done (--force evaluates them again); "
-          f"results in {args.out}/<run>/eval/")
+          f"results in {args.out}/<run>/{where}/")
     return 0
 
 
@@ -91,6 +98,7 @@ def cmd_suite_report(args: argparse.Namespace) -> int:
 def cmd_suite_publish(args: argparse.Namespace) -> int:
     from .suite_publish import publish_suite, published_table
 
-    published = publish_suite(args.out, args.registry, org=args.org, slim=args.slim, runs=args.runs)
+    published = publish_suite(args.out, args.registry, org=args.org, slim=args.slim, runs=args.runs,
+                              storage_dtype=args.storage_dtype)
     print(published_table(published))
     return 0

@@ -29,7 +29,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from ._io import atomic_write_json
-from .checkpoint import CheckpointError, read_config
+from .checkpoint import STORAGE_DTYPES, CheckpointError, read_config, slim_checkpoint
 from .data.episodes import EpisodeDataset
 from .suite import PLAN_FILE, STATUS_FILE, finished_run_state
 
@@ -62,6 +62,9 @@ class SuiteRun:
         status: ``suite.json``'s status (``"complete"``, ``"time_limit"``, ...).
         run_dir: ``OUT/<name>``.
         config: its full training configuration from ``suite_plan.json`` (empty when not recorded).
+        storage_dtype: ``"float32"``: the run's own checkpoint and its evaluations; ``"float16"``: its float16
+            slim copy (``OUT/<name>/checkpoint-float16``, made by :meth:`cut_copy`) and that copy's evaluations
+            (``OUT/<name>/eval-float16``), for publishing half-size revisions scored as they ship.
     """
 
     name: str
@@ -71,22 +74,45 @@ class SuiteRun:
     status: str
     run_dir: Path
     config: dict[str, Any] = field(default_factory=dict, compare=False)
+    storage_dtype: str = "float32"
 
     @property
-    def checkpoint_dir(self) -> Path:
-        """``OUT/<name>/checkpoint``."""
+    def trained_checkpoint_dir(self) -> Path:
+        """``OUT/<name>/checkpoint``: what training wrote."""
         return self.run_dir / "checkpoint"
 
     @property
+    def checkpoint_dir(self) -> Path:
+        """The checkpoint evaluated and published: ``OUT/<name>/checkpoint``, or ``checkpoint-float16``."""
+        if self.storage_dtype == "float32":
+            return self.trained_checkpoint_dir
+        return self.run_dir / f"checkpoint-{self.storage_dtype}"
+
+    @property
     def eval_dir(self) -> Path:
-        """``OUT/<name>/eval``."""
-        return self.run_dir / EVAL_DIR
+        """``OUT/<name>/eval`` (``eval-float16`` for the float16 copy)."""
+        return self.run_dir / (EVAL_DIR if self.storage_dtype == "float32" else f"{EVAL_DIR}-{self.storage_dtype}")
 
     @property
     def finished(self) -> bool:
         """The run wrote its final checkpoint."""
-        return (self.checkpoint_dir / "config.json").is_file() and (
+        return (self.trained_checkpoint_dir / "config.json").is_file() and (
             self.status == "complete" or finished_run_state(self.run_dir) is not None)
+
+    def cut_copy(self) -> None:
+        """Make (or remake, when training rewrote the checkpoint since) the float16 slim copy this run stands for;
+        nothing for float32."""
+        if self.storage_dtype == "float32":
+            return
+        source = read_config(self.trained_checkpoint_dir)
+        try:
+            copy = read_config(self.checkpoint_dir)
+        except CheckpointError:
+            copy = None
+        current = (copy is not None and copy.get("storage_dtype") == self.storage_dtype
+                   and (copy.get("full_checkpoint") or {}).get("files") == source.get("files"))
+        if not current:
+            slim_checkpoint(self.trained_checkpoint_dir, self.checkpoint_dir, storage_dtype=self.storage_dtype)
 
     @property
     def policy_kinds(self) -> tuple[str, ...]:
@@ -107,12 +133,15 @@ def _read_json(path: Path, what: str) -> Any:
         raise SuiteEvalError(f"{what} {path} is not valid JSON: {exc}") from exc
 
 
-def read_suite(out_dir: str | os.PathLike[str]) -> list[SuiteRun]:
-    """The runs of a suite directory, in plan order.
+def read_suite(out_dir: str | os.PathLike[str], storage_dtype: str = "float32") -> list[SuiteRun]:
+    """The runs of a suite directory, in plan order (``storage_dtype``: see :class:`SuiteRun`).
 
     Raises:
-        SuiteEvalError: no ``suite.json`` (not a ``yoeo train-suite`` directory) or unreadable status files.
+        SuiteEvalError: no ``suite.json`` (not a ``yoeo train-suite`` directory), unreadable status files or an
+            unknown storage dtype.
     """
+    if storage_dtype not in STORAGE_DTYPES:
+        raise SuiteEvalError(f"storage dtype must be one of {', '.join(STORAGE_DTYPES)}, got {storage_dtype!r}")
     out = Path(out_dir)
     status_path = out / STATUS_FILE
     if not out.is_dir():
@@ -139,7 +168,7 @@ def read_suite(out_dir: str | os.PathLike[str]) -> list[SuiteRun]:
         runs.append(SuiteRun(
             name=entry["name"], algorithm=algorithm, dataset=str(spec.get("dataset", entry.get("dataset", ""))),
             seed=int(spec.get("seed", entry.get("seed", 0))), status=str(entry.get("status", "unknown")),
-            run_dir=out / entry["name"], config=dict(configs.get(entry["name"], {}))))
+            run_dir=out / entry["name"], config=dict(configs.get(entry["name"], {})), storage_dtype=storage_dtype))
     return runs
 
 
@@ -361,6 +390,7 @@ def evaluate_suite(
     dataset_overrides: Mapping[str, str] | None = None,
     num_envs: int | None = None,
     progress: bool = True,
+    storage_dtype: str = "float32",
 ) -> SuiteEvalResult:
     """Evaluate the policies of every finished run of a suite, one ``evaluate_many`` call per task.
 
@@ -381,6 +411,9 @@ def evaluate_suite(
             e.g. when the suite was trained on another machine.
         num_envs: gymnasium backend: sub-environments per policy.
         progress: one progress bar over all episodes of all policies.
+        storage_dtype: ``"float16"`` evaluates each run's float16 slim copy, cut first where missing or stale
+            (``OUT/<name>/checkpoint-float16``, results in ``eval-float16/``), for ``suite-publish
+            --storage-dtype float16``.
 
     Returns:
         every selected policy with its status and score.
@@ -397,7 +430,7 @@ def evaluate_suite(
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise SuiteEvalError(f"episodes must be an integer >= 1, got {episodes!r}")
     out = Path(out_dir)
-    chosen, notes = select_runs(read_suite(out), runs)
+    chosen, notes = select_runs(read_suite(out, storage_dtype), runs)
     resolved = resolve_backend(backend)
     options = EvalOptions(episodes, int(seed), resolved, max_episode_steps)
     torch_device, warp_device = _devices(resolved, device, torch)
@@ -429,8 +462,9 @@ def evaluate_suite(
     configs: dict[str, dict[str, Any]] = {}
     for run in chosen:
         try:
+            run.cut_copy()
             configs[run.name] = read_config(run.checkpoint_dir)
-        except CheckpointError as exc:
+        except (CheckpointError, ValueError) as exc:  # (ValueError: weights beyond float16's range)
             raise SuiteEvalError(f"run {run.name!r}: {exc}") from exc
     by_env: dict[str, list[SuiteRun]] = defaultdict(list)
     for run in chosen:

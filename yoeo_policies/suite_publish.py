@@ -80,6 +80,8 @@ def _group(runs: Sequence[SuiteRun]) -> dict[tuple[str, str], list[tuple[SuiteRu
 
 def _suite_block(members: Sequence[tuple[SuiteRun, dict[str, dict[str, Any]]]], chosen: SuiteRun,
                  source_files: Mapping[str, Any], slim: bool) -> dict[str, Any]:
+    """What ``suite`` of the published ``eval_results.json`` records (the storage dtype only when not float32, so
+    that float32 publications compare equal to those made before float16 storage existed)."""
     kinds = chosen.policy_kinds
     seeds = [{"run": run.name, "seed": run.seed, **{kind: _score(payloads.get(kind)) for kind in kinds}}
              for run, payloads in sorted(members, key=lambda m: (m[0].seed, m[0].name))]
@@ -91,7 +93,8 @@ def _suite_block(members: Sequence[tuple[SuiteRun, dict[str, dict[str, Any]]]], 
     options = (next(iter(members[0][1].values())).get("suite_eval") or {}).get("options")
     return {"published_run": chosen.name, "published_seed": chosen.seed, "default_kind": DEFAULT_KIND[chosen.algorithm],
             "seeds": seeds, "summary": summary, "options": options, "source_checkpoint_files": dict(source_files),
-            "slim": bool(slim)}
+            "slim": bool(slim),
+            **({"storage_dtype": chosen.storage_dtype} if chosen.storage_dtype != "float32" else {})}
 
 
 def _card_notes(block: Mapping[str, Any], dataset: str, algorithm: str) -> list[str]:
@@ -137,6 +140,7 @@ def publish_suite(
     org: str = "yoeo",
     slim: bool = False,
     runs: Sequence[str] | None = None,
+    storage_dtype: str = "float32",
 ) -> list[PublishedPolicy]:
     """Publish one YOEO and one BC id per evaluated dataset of a suite (see the module docstring).
 
@@ -147,6 +151,8 @@ def publish_suite(
         slim: publish slim checkpoints (:meth:`Registry.publish`'s ``slim``: YOEO's ``q`` and ``actor`` without
             the value ensemble and optimiser state; BC without optimiser state); both policies still load.
         runs: only these runs (default: every evaluated run).
+        storage_dtype: ``"float16"`` (with ``slim``) publishes each run's float16 copy with that copy's own
+            evaluations (``yoeo suite-evaluate --storage-dtype float16`` makes both).
 
     Raises:
         SuiteEvalError: not a suite directory, unknown runs, or nothing evaluated to publish.
@@ -154,7 +160,9 @@ def publish_suite(
     """
     from .checkpoint import read_config
 
-    all_runs = read_suite(out_dir)
+    if storage_dtype != "float32" and not slim:
+        raise SuiteEvalError(f"storage dtype {storage_dtype} is for slim revisions: pass slim=True (--slim) with it")
+    all_runs = read_suite(out_dir, storage_dtype)
     if runs:
         known = {r.name for r in all_runs}
         unknown = [n for n in runs if n not in known]
@@ -164,8 +172,10 @@ def publish_suite(
         all_runs = [r for r in all_runs if r.name in set(runs)]
     groups = _group(all_runs)
     if not groups:
-        raise SuiteEvalError(f"nothing to publish in {out_dir}: no run has evaluation results (run `yoeo "
-                             f"suite-evaluate {out_dir}` first)")
+        of_copy, flag = ("", "") if storage_dtype == "float32" else (f" of its {storage_dtype} copy",
+                                                                      f" --storage-dtype {storage_dtype}")
+        raise SuiteEvalError(f"nothing to publish in {out_dir}: no run has evaluation results{of_copy} (run `yoeo "
+                             f"suite-evaluate {out_dir}{flag}` first)")
     registry = Registry(registry_dir)
     published: list[PublishedPolicy] = []
     for (dataset, algorithm), members in sorted(groups.items()):
@@ -188,7 +198,7 @@ def publish_suite(
         payload = dict(payloads[default])
         payload["suite"] = block
         entry = registry.publish(chosen.checkpoint_dir, policy_id, payload, policy_kind=default, slim=slim,
-                                 card_notes=_card_notes(block, dataset, algorithm))
+                                 storage_dtype=storage_dtype, card_notes=_card_notes(block, dataset, algorithm))
         published.append(PublishedPolicy(str(entry.id), chosen.name, algorithm, default, dataset, "published",
                                          seeds))
     return published
