@@ -30,6 +30,7 @@ import numpy as np
 
 from ._io import atomic_write_json
 from .checkpoint import STORAGE_DTYPES, CheckpointError, read_config, slim_checkpoint
+from .checkpoint import storage_dtype as checkpoint_storage_dtype  # (storage_dtype names the arguments here)
 from .data.episodes import EpisodeDataset
 from .suite import PLAN_FILE, STATUS_FILE, finished_run_state
 
@@ -228,7 +229,7 @@ def _evaluated_files(config: Mapping[str, Any]) -> list[dict[str, Any]]:
     copy (its networks bit for bit those of the full checkpoint it records), the full checkpoint's files. A
     float16 copy's rounded weights are scored on their own."""
     full = (config.get("full_checkpoint") or {}).get("files")
-    if config.get("storage_dtype", "float32") != "float32":
+    if checkpoint_storage_dtype(config) != "float32":
         full = None
     return [_checkpoint_files(config)] + ([json.loads(json.dumps(full))] if full else [])
 
