@@ -811,8 +811,11 @@ def _stored_as(tensors: Mapping[str, torch.Tensor], dtype: str, source: Path) ->
     target = STORAGE_DTYPES[dtype]
     out: dict[str, torch.Tensor] = {}
     for key, value in tensors.items():
-        cast = value.to(target).contiguous() if value.is_floating_point() else value
-        if value.is_floating_point() and bool((torch.isinf(cast) & torch.isfinite(value)).any()):
+        if not value.is_floating_point() or value.dtype == target:
+            out[key] = value
+            continue
+        cast = value.to(target).contiguous()
+        if bool((torch.isinf(cast) & torch.isfinite(value)).any()):
             largest = float(value[torch.isfinite(value)].abs().max())
             raise ValueError(f"{source / MODEL_FILE}: {key} holds values up to {largest:.6g} in magnitude, beyond "
                              f"{dtype}'s range ({torch.finfo(target).max:.6g}); keep it as float32")

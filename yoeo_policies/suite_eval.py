@@ -110,7 +110,7 @@ class SuiteRun:
             copy = read_config(self.checkpoint_dir)
         except CheckpointError:
             copy = None
-        current = (copy is not None and copy.get("storage_dtype") == self.storage_dtype
+        current = (copy is not None and checkpoint_storage_dtype(copy) == self.storage_dtype
                    and (copy.get("full_checkpoint") or {}).get("files") == source.get("files"))
         if not current:
             slim_checkpoint(self.trained_checkpoint_dir, self.checkpoint_dir, storage_dtype=self.storage_dtype)
