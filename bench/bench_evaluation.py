@@ -5,8 +5,11 @@
 
 Warp rows report initialisation (model upload, kernel compile or cache load, graph capture) apart
 from the run, the wall time per step of the batch (the batch runs until its longest episode ends) and, measured
-in the same process, MuJoCo Warp physics alone at the same number of worlds; "overhead" is what the evaluation
-(policy, observations, rewards, freezing, bookkeeping) adds to the physics; the first Warp row of a process also pays the kernel load for that model. Gymnasium
+in the same process, MuJoCo Warp physics alone at the same number of worlds: "physics ms" along the evaluation's
+own trajectories (the same episodes again with every physics launch timed), "physics at rest ms" from the reset
+state with zero controls. "overhead" is what the evaluation (policy, observations, rewards, freezing,
+bookkeeping) adds to the physics along the trajectories; the first Warp row of a process also pays the kernel
+load for that model, and a fused row (``--fuse on``) is preceded by an untimed short run that compiles it. Gymnasium
 rows use ``AsyncVectorEnv`` with one worker per CPU core (``--num-envs``). ``--policies linear`` (default) uses
 fixed random linear torch policies (``tanh(obs @ W)``), whose Hopper and Walker2d episodes end after a few steps;
 ``--policies sac`` uses the SAC behaviour actors shipped with the package for the locomotion tasks (the medium and
@@ -19,6 +22,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +35,7 @@ from evaluation.tasks import get_task, known_tasks  # noqa: E402
 
 DEFAULT_TASKS = ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"]
 LOCOMOTION = set(DEFAULT_TASKS)
+WARM_UP_REPORTS = 3  # progress reports (one per host sync) of the untimed run that compiles a fused variant first
 
 
 class LinearPolicy:
@@ -137,10 +142,12 @@ def main(argv: list[str] | None = None) -> None:
             for mode, fuse, loop in variants:
                 for k in args.packed:
                     policies, source = make_policies(args.policies, task, k, torch_device)
+                    options = {"device": args.device, "progress": False, "fuse_ops": fuse == "on",
+                               "step_graph": None if mode == "auto" else False, "rollout_graph": loop == "on"}
+                    if fuse == "on":  # torch.compile of the fused ops for this batch size, outside the timed run
+                        warm_up(policies, task, args.episodes, args.max_steps, options)
                     results = evaluate_many(policies, task, episodes=args.episodes, backend="warp",
-                                            device=args.device, max_episode_steps=args.max_steps, progress=False,
-                                            step_graph=None if mode == "auto" else False, fuse_ops=fuse == "on",
-                                            rollout_graph=loop == "on")
+                                            max_episode_steps=args.max_steps, **options)
                     config = results[0].config
                     graphs = ("rollout graph" if config.get("rollout_graph")
                               else "step graph" if config.get("step_graph") else "")
@@ -151,8 +158,10 @@ def main(argv: list[str] | None = None) -> None:
                                              if config.get(key)}
                     worlds = k * args.episodes
                     if worlds not in physics.setdefault(task.env_id, {}):
-                        physics[task.env_id][worlds] = physics_ms(task, worlds, args.device, args.physics_steps)
-                    row["physics_ms"] = physics[task.env_id][worlds]
+                        physics[task.env_id][worlds] = (
+                            trajectory_physics_ms(policies, task, args.episodes, args.device, args.max_steps),
+                            physics_ms(task, worlds, args.device, args.physics_steps))
+                    row["physics_ms"], row["physics_at_rest_ms"] = physics[task.env_id][worlds]
                     row["overhead_pct"] = 100.0 * (row["ms_per_batch_step"] / row["physics_ms"] - 1.0)
                     rows.append(row)
         if "gymnasium" in args.backends:
@@ -170,10 +179,76 @@ def main(argv: list[str] | None = None) -> None:
         args.json.write_text(json.dumps({"rows": rows, "cpu_count": os.cpu_count()}, indent=2) + "\n")
 
 
-def physics_ms(task, worlds: int, device: str | None, steps: int = 200) -> float:
-    """MuJoCo Warp physics alone (the env step's substeps, graph-replayed) in ms per env step at ``worlds``."""
-    import time
+class _WarmedUp(Exception):
+    """Ends an untimed warm-up evaluation."""
 
+
+def warm_up(policies: dict, task, episodes: int, max_steps: int | None, options: dict) -> None:
+    """Run the evaluation as configured for its first progress reports only (compiles what it compiles lazily, with
+    the same episode limit, so that nothing is compiled again in the timed run), then stop it."""
+    reports = 0
+
+    def stop_soon(done: list[int]) -> None:
+        nonlocal reports
+        reports += 1
+        if reports >= WARM_UP_REPORTS:
+            raise _WarmedUp
+
+    try:
+        evaluate_many(policies, task, episodes=episodes, backend="warp", max_episode_steps=max_steps,
+                      on_progress=stop_soon, **options)
+    except _WarmedUp:
+        pass
+
+
+def trajectory_physics_ms(policies: dict, task, episodes: int, device: str | None, max_steps: int | None) -> float:
+    """MuJoCo Warp physics time per env step along the evaluation's own trajectories, in ms.
+
+    The physics cost of a step depends on the state (contacts, constraint rows, solver iterations: an Adroit
+    hand's no-slip solve takes several times longer while it grasps than at rest), so the evaluation is run once
+    more with the env step eager and every physics launch timed (:func:`timed_physics_launches`).
+    """
+    spans = timed_physics_launches(policies, task, episodes, device, max_steps)
+    return sum(spans) / len(spans)
+
+
+def timed_physics_launches(policies: dict, task, episodes: int, device: str | None,
+                           max_steps: int | None) -> list[float]:
+    """The evaluation run with the env step eager, returning the ms of each physics launch (one per batch step):
+    CUDA events around the launch on CUDA (the step's other work is queued outside them), the wall clock on Warp's
+    CPU device."""
+    from evaluation.warp_env import WarpBatchEnv
+
+    launch_physics = WarpBatchEnv._physics
+    spans: list = []
+
+    def timed(env: WarpBatchEnv) -> None:
+        if env.device.type == "cuda":
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            launch_physics(env)
+            end.record()
+            spans.append((start, end))
+        else:
+            began = time.perf_counter()
+            launch_physics(env)
+            spans.append((time.perf_counter() - began) * 1e3)
+
+    WarpBatchEnv._physics = timed  # type: ignore[method-assign]
+    try:
+        evaluate_many(policies, task, episodes=episodes, backend="warp", device=device, max_episode_steps=max_steps,
+                      progress=False, step_graph=False, rollout_graph=False)
+    finally:
+        WarpBatchEnv._physics = launch_physics  # type: ignore[method-assign]
+    if spans and isinstance(spans[0], tuple):
+        torch.cuda.synchronize()
+        spans = [start.elapsed_time(end) for start, end in spans]
+    return spans
+
+
+def physics_ms(task, worlds: int, device: str | None, steps: int = 200) -> float:
+    """MuJoCo Warp physics alone (the env step's substeps, graph-replayed) in ms per env step at ``worlds``, from
+    the reset state with zero controls (cheaper than along a trajectory wherever contacts build up)."""
     from evaluation.warp_env import WarpBatchEnv
 
     env = WarpBatchEnv(task, worlds, device=device, step_graph=False)
@@ -210,11 +285,12 @@ def _row(task: str, backend: str, k: int, results: list) -> dict:
 
 def _table(rows: list[dict]) -> str:
     header = ["task", "policies", "backend", "K", "episodes", "env steps", "init s", "run s", "run s / policy", "steps/s",
-              "ms / batch step", "physics ms", "overhead"]
+              "ms / batch step", "physics ms", "physics at rest ms", "overhead"]
     body = [[r["task"], r.get("policy_source", "-"), r["backend"], str(r["policies"]), str(r["episodes"]), str(r["env_steps"]),
              f"{r['init_s']:.2f}", f"{r['run_s']:.2f}", f"{r['run_s'] / r['policies']:.2f}",
              f"{r['steps_per_s']:.0f}", f"{r['ms_per_batch_step']:.2f}",
              f"{r['physics_ms']:.2f}" if "physics_ms" in r else "-",
+             f"{r['physics_at_rest_ms']:.2f}" if "physics_at_rest_ms" in r else "-",
              f"{r['overhead_pct']:.0f}%" if "overhead_pct" in r else "-"] for r in rows]  # fmt: skip
     widths = [max(len(x) for x in col) for col in zip(header, *body)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)), "  ".join("-" * w for w in widths)]

@@ -12,8 +12,10 @@ means launch gaps dominate and fewer, larger kernels are the way down.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 from collections import defaultdict
+from collections.abc import Iterator
 
 import torch
 from torch.profiler import ProfilerActivity, profile
@@ -25,6 +27,18 @@ from yoeo_policies.config import YOEOConfig
 from yoeo_policies.data.nstep import NStepSampler
 from yoeo_policies.steps import training_step
 from yoeo_policies.trainer import cuda_matmul_tf32
+
+
+@contextlib.contextmanager
+def preferred_blas(name: str) -> Iterator[None]:
+    """torch's preferred BLAS library set to ``name`` while inside ("default" leaves it as it is)."""
+    previous = torch.backends.cuda.preferred_blas_library()
+    if name != "default":
+        torch.backends.cuda.preferred_blas_library(name)
+    try:
+        yield
+    finally:
+        torch.backends.cuda.preferred_blas_library(previous)
 
 
 def kernel_table(step, steps: int) -> tuple[int, float, list[tuple[str, float, int]]]:
@@ -54,6 +68,8 @@ def main() -> None:
     parser.add_argument("--no-compile", action="store_true", help="profile the uncompiled losses")
     parser.add_argument("--autotune", nargs="+", default=["off"], choices=["off", "on"],
                         help="compile the losses with Inductor's matmul autotuning off and/or on")
+    parser.add_argument("--blas", nargs="+", default=["default"], choices=["default", "cublas", "cublaslt"],
+                        help="torch's preferred BLAS library for the matmuls (torch.backends.cuda.preferred_blas_library)")
     parser.add_argument("--steps", type=int, default=20, help="profiled steps per row")
     parser.add_argument("--timed-steps", type=int, default=1000, help="steps timed for each row's wall time")
     parser.add_argument("--json", default=None)
@@ -64,8 +80,8 @@ def main() -> None:
     torch.manual_seed(0)
     sampler = NStepSampler(random_dataset(args.obs_dim, args.act_dim, 200_000), device=device)
     rows = []
-    for precision, autotune in [(p, a) for a in args.autotune for p in args.tf32]:
-        with cuda_matmul_tf32(precision == "on"):
+    for precision, autotune, blas in [(p, a, b) for a in args.autotune for p in args.tf32 for b in args.blas]:
+        with cuda_matmul_tf32(precision == "on"), preferred_blas(blas):
             learner = YOEOLearner(args.obs_dim, args.act_dim, YOEOConfig()).to(device)
             learner.make_optimizers(capturable=True)
             if not args.no_compile:
@@ -74,17 +90,17 @@ def main() -> None:
                 step = CapturedStep(training_step(learner, sampler, 100, stage_name), capture=True)
                 wall_ms = timed(step, args.timed_steps, device)
                 kernels, kernel_us, top = kernel_table(step, args.steps)
-                rows.append({"tf32": precision, "autotune": autotune, "stage": stage, "wall_ms": wall_ms, "kernels": kernels,
+                rows.append({"tf32": precision, "autotune": autotune, "blas": blas, "stage": stage, "wall_ms": wall_ms, "kernels": kernels,
                              "kernel_us": kernel_us, "top": top})
     print(f"\nYOEO step profile, {torch.cuda.get_device_name(device)}, torch {torch.__version__}, "
           f"compiled losses: {not args.no_compile}, CUDA graph\n")
-    print("| stage | TF32 | autotuned | wall ms/step | kernels/step | kernel time us/step | gaps us/step |")
-    print("|---|---|---|---|---|---|---|")
+    print("| stage | TF32 | autotuned | BLAS | wall ms/step | kernels/step | kernel time us/step | gaps us/step |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['stage']} | {r['tf32']} | {r['autotune']} | {r['wall_ms']:.3f} | {r['kernels']} | {r['kernel_us']:.0f} | "
+        print(f"| {r['stage']} | {r['tf32']} | {r['autotune']} | {r['blas']} | {r['wall_ms']:.3f} | {r['kernels']} | {r['kernel_us']:.0f} | "
               f"{r['wall_ms'] * 1e3 - r['kernel_us']:.0f} |")
     for r in rows:
-        print(f"\n{r['stage']}, TF32 {r['tf32']}, autotuned {r['autotune']}: costliest kernels (us per step, launches per step)")
+        print(f"\n{r['stage']}, TF32 {r['tf32']}, autotuned {r['autotune']}, BLAS {r['blas']}: costliest kernels (us per step, launches per step)")
         for name, us, n in r["top"]:
             print(f"  {us:7.1f}  x{n:<3} {name[:110]}")
     if args.json:

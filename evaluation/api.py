@@ -186,8 +186,8 @@ def evaluate_many(
         rollout_graph: warp backend on CUDA: ``True`` records each whole loop step (policies, env step,
             bookkeeping) as one CUDA graph (for a policy that does not declare ``cuda_graph_safe``, as
             yoeo-policies' do, you vouch that it makes no host reads); falls back to eager, with the reason in the
-            result's config. Default ``None``: off until the recorded loop has been checked on a GPU
-            (:data:`evaluation.warp_backend.RECORD_DECLARED_BY_DEFAULT`).
+            result's config. Default ``None``: recorded when every policy declares ``cuda_graph_safe``
+            (:data:`evaluation.warp_backend.RECORD_DECLARED_BY_DEFAULT`); ``False``: never.
         warp_sizes: warp backend: contact/constraint buffer sizes (default: the task's).
         on_progress: called after every env step with the number of finished episodes of each
             policy (a list, in order); an exception it raises stops the evaluation and propagates

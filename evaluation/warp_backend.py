@@ -18,12 +18,12 @@ from evaluation.warp_env import WarpBatchEnv, compiled_if, overflow_names
 
 
 _SYNC_EVERY = 8
-#: Whether ``rollout_graph=None`` records the loop step of policies that declare themselves capturable. Off until
-#: the recorded loop has matched the eager loop on a GPU (the CUDA tests of ``tests/test_eval_rollout_graph.py``):
-#: on an H100 (2026-12-14) the first version let the buffers the graph reads its observations from be freed and
-#: reused by the host's every-8-step checks, which corrupted the first worlds' observations (fixed since, not yet
-#: run on a GPU).
-RECORD_DECLARED_BY_DEFAULT = False
+#: Whether ``rollout_graph=None`` records the loop step of policies that declare themselves capturable. On since
+#: the recorded loop matched the eager loop on an H100 (2026-12-14: the CUDA test over 40 steps, and the mean
+#: returns of the eight tasks' benchmark rows with and without it). Its first version, run on an H100 the day
+#: before, let the buffers the graph reads its observations from be freed and reused by the host's every-8-step
+#: checks, which corrupted the first worlds' observations.
+RECORD_DECLARED_BY_DEFAULT = True
 
 
 class WarpRollout:
@@ -39,9 +39,9 @@ class WarpRollout:
     the env step and the bookkeeping) in one CUDA graph from the third step on, so that a step is
     one launch. ``True`` records it (for a policy that does not declare itself capturable with
     ``cuda_graph_safe``, as yoeo-policies' policies do, you vouch that it makes no host reads and keeps
-    no host-side state). ``None`` (default) is off for now (:data:`RECORD_DECLARED_BY_DEFAULT`; it will
-    record declared policies once the recorded loop has been checked on a GPU). A loop step that cannot
-    be recorded runs eagerly and :attr:`rollout_graph_error` says why.
+    no host-side state). ``None`` (default) records it when every policy declares itself capturable
+    (:data:`RECORD_DECLARED_BY_DEFAULT`); ``False`` never records. A loop step that cannot be recorded runs
+    eagerly and :attr:`rollout_graph_error` says why.
     """
 
     def __init__(

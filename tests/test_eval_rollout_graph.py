@@ -27,8 +27,12 @@ class LinearPolicy:
         self.weight = 0.3 * torch.randn(obs_dim, act_dim, generator=torch.Generator().manual_seed(seed))
         self.action_space = gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32)
 
+        self._on: dict[torch.device, torch.Tensor] = {}
+
     def act(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(obs.to(torch.float32) @ self.weight.to(obs.device))
+        if obs.device not in self._on:  # one upload, on the first (eager) call: a copy is not recordable
+            self._on[obs.device] = self.weight.to(obs.device)
+        return torch.tanh(obs.to(torch.float32) @ self._on[obs.device])
 
 
 class Replayer:

@@ -1,0 +1,58 @@
+"""The evaluation benchmark's measuring helpers: physics timed along the evaluation's own trajectories, and the
+untimed warm-up that stops early."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evaluation import evaluate
+from evaluation.warp_backend import _SYNC_EVERY
+from evaluation.warp_env import WarpBatchEnv
+
+pytest.importorskip("mujoco_warp")
+
+
+def load_bench():
+    path = Path(__file__).resolve().parents[1] / "bench" / "bench_evaluation.py"
+    spec = importlib.util.spec_from_file_location("bench_evaluation", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)  # type: ignore[union-attr]
+    return module
+
+
+class CountingPolicy:
+    """Constant actions; counts its calls (one per env step of the batch)."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        return np.full((obs.shape[0], 3), 0.2, np.float32)
+
+
+def test_physics_is_timed_once_per_batch_step_and_the_env_is_left_as_it_was() -> None:
+    bench = load_bench()
+    launch_physics = WarpBatchEnv._physics
+    policy = CountingPolicy()
+    spans = bench.timed_physics_launches({"p": policy}, bench.get_task("hopper"), 2, "cpu", 12)
+    result = evaluate(CountingPolicy(), "hopper", episodes=2, backend="warp", device="cpu", max_episode_steps=12,
+                      progress=False)
+    batch_steps = max(r.length for r in result.records)
+    # one launch per step of the batch, which runs on to the host sync that notices every episode is done; the
+    # policy is called at each of them and once before, when evaluate checks its answer
+    assert len(spans) == policy.calls - 1 == -(-batch_steps // _SYNC_EVERY) * _SYNC_EVERY
+    assert all(ms > 0 for ms in spans)
+    assert WarpBatchEnv._physics is launch_physics
+
+
+def test_warm_up_stops_after_its_first_progress_reports() -> None:
+    bench = load_bench()
+    policy = CountingPolicy()
+    bench.warm_up({"p": policy}, bench.get_task("hopper"), 2, 200, {"device": "cpu", "progress": False})
+    # a report at every host sync (every 8 steps from step 0): it stops long before the 200-step limit
+    assert 0 < policy.calls <= _SYNC_EVERY * (bench.WARM_UP_REPORTS - 1) + 1
