@@ -178,6 +178,21 @@ def test_cuda_rollout_graph_matches_the_eager_loop() -> None:
 
 
 @cuda
+def test_cuda_rollout_graph_records_the_nonparametric_policy_and_matches_the_eager_loop() -> None:
+    hopper = get_task("hopper")
+    nonparametric = policies_from_learner(small_learner(11, 3).to("cuda"),
+                                          toy_dataset(11, np.full(3, -1.0), np.ones(3)), "Hopper-v5",
+                                          hopper.observation_space, hopper.action_space)[1]
+    assert nonparametric.cuda_graph_safe  # the exact index, on the networks' device
+    runs = {mode: evaluate(nonparametric, "hopper", episodes=8, backend="warp", max_episode_steps=40,
+                           progress=False, rollout_graph=mode) for mode in (None, False)}
+    assert runs[None].config["rollout_graph"] and not runs[False].config["rollout_graph"]
+    assert [r.length for r in runs[None].records] == [r.length for r in runs[False].records]
+    np.testing.assert_allclose([r.episode_return for r in runs[None].records],
+                               [r.episode_return for r in runs[False].records], rtol=1e-4)
+
+
+@cuda
 def test_cuda_policy_that_reads_the_host_falls_back_to_eager() -> None:
     result = evaluate(HostReadingPolicy(11, 3), "hopper", episodes=4, backend="warp", max_episode_steps=20,
                       progress=False, rollout_graph=True)
