@@ -9,7 +9,7 @@ in the same process, MuJoCo Warp physics alone at the same number of worlds: "ph
 own trajectories (the same episodes again with every physics launch timed), "physics at rest ms" from the reset
 state with zero controls. "overhead" is what the evaluation (policy, observations, rewards, freezing,
 bookkeeping) adds to the physics along the trajectories; the first Warp row of a process also pays the kernel
-load for that model, and a fused row (``--fuse on``) is preceded by an untimed short run that compiles it. Gymnasium
+load for that model, and a fused row (``--fuse on``) its compilation (in "init s"). Gymnasium
 rows use ``AsyncVectorEnv`` with one worker per CPU core (``--num-envs``). ``--policies linear`` (default) uses
 fixed random linear torch policies (``tanh(obs @ W)``), whose Hopper and Walker2d episodes end after a few steps;
 ``--policies sac`` uses the SAC behaviour actors shipped with the package for the locomotion tasks (the medium and
@@ -35,7 +35,6 @@ from evaluation.tasks import get_task, known_tasks  # noqa: E402
 
 DEFAULT_TASKS = ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"]
 LOCOMOTION = set(DEFAULT_TASKS)
-WARM_UP_REPORTS = 3  # progress reports (one per host sync) of the untimed run that compiles a fused variant first
 
 
 class LinearPolicy:
@@ -144,8 +143,6 @@ def main(argv: list[str] | None = None) -> None:
                     policies, source = make_policies(args.policies, task, k, torch_device)
                     options = {"device": args.device, "progress": False, "fuse_ops": fuse == "on",
                                "step_graph": None if mode == "auto" else False, "rollout_graph": loop == "on"}
-                    if fuse == "on":  # torch.compile of the fused ops for this batch size, outside the timed run
-                        warm_up(policies, task, args.episodes, args.max_steps, options)
                     results = evaluate_many(policies, task, episodes=args.episodes, backend="warp",
                                             max_episode_steps=args.max_steps, **options)
                     config = results[0].config
@@ -177,28 +174,6 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.json is not None:
         args.json.write_text(json.dumps({"rows": rows, "cpu_count": os.cpu_count()}, indent=2) + "\n")
-
-
-class _WarmedUp(Exception):
-    """Ends an untimed warm-up evaluation."""
-
-
-def warm_up(policies: dict, task, episodes: int, max_steps: int | None, options: dict) -> None:
-    """Run the evaluation as configured for its first progress reports only (compiles what it compiles lazily, with
-    the same episode limit, so that nothing is compiled again in the timed run), then stop it."""
-    reports = 0
-
-    def stop_soon(done: list[int]) -> None:
-        nonlocal reports
-        reports += 1
-        if reports >= WARM_UP_REPORTS:
-            raise _WarmedUp
-
-    try:
-        evaluate_many(policies, task, episodes=episodes, backend="warp", max_episode_steps=max_steps,
-                      on_progress=stop_soon, **options)
-    except _WarmedUp:
-        pass
 
 
 def trajectory_physics_ms(policies: dict, task, episodes: int, device: str | None, max_steps: int | None) -> float:

@@ -79,6 +79,7 @@ class WarpRollout:
         self._want_rollout_graph = cuda_step and (
             rollout_graph is True or (rollout_graph is None and declared and RECORD_DECLARED_BY_DEFAULT))
         self._actions = torch.zeros(self.env.nworld, task.act_dim, dtype=torch.float32, device=self.env.device)
+        self._compile_seconds = 0.0
         self.rollout_graph_error: str | None = None
         """Why the loop step could not be recorded in a CUDA graph (``None``: recorded, or not tried)."""
         self.uses_rollout_graph = False
@@ -86,8 +87,30 @@ class WarpRollout:
 
     @property
     def init_seconds(self) -> float:
-        """Model upload, kernel compile/load and graph capture time."""
-        return self.env.init_seconds
+        """Model upload, kernel compile/load and graph capture time, and the ``fuse_ops`` compilation of
+        :meth:`compile_fused_ops`."""
+        return self.env.init_seconds + self._compile_seconds
+
+    def compile_fused_ops(self, seed: int = 0) -> None:
+        """With ``fuse_ops``, compile the env step's fused torch work and the per-step bookkeeping now instead of in
+        the first steps of :meth:`run` (its time goes to :attr:`init_seconds`): a reset, one step in which every
+        world is inactive and the physics is skipped (:meth:`WarpBatchEnv.compile_fused_ops`), and the
+        bookkeeping of that step, then the sums are cleared. Nothing the evaluation computes changes; call
+        :meth:`reset` afterwards as usual. Without ``fuse_ops`` it does nothing."""
+        if not self.env.fuses_ops:
+            return
+        start = time.perf_counter()
+        self.reset(seed)
+        env = self.env
+        out = env.compile_fused_ops()
+        with env.stream_scope():
+            self._screen(self._actions)  # finite (zero) actions: records nothing
+            inactive = torch.zeros(env.nworld, dtype=torch.bool, device=env.device)
+            self._accumulate(out.reward, out.terminated, out.truncated, out.success, out.nonfinite, out.overflow,
+                             inactive, env.t)
+        env.synchronize()
+        self._tally.clear()
+        self._compile_seconds += time.perf_counter() - start
 
     def _bad_action_error(self, bad_step: torch.Tensor) -> Exception:
         """The error for the first step at which a policy returned NaN/inf actions."""
@@ -311,6 +334,7 @@ def run_warp(
     rollout = WarpRollout(task, policies, episodes, device=device, max_episode_steps=max_episode_steps,
                           graph=graph, sizes=sizes, references=references, step_graph=step_graph,
                           fuse_ops=fuse_ops, rollout_graph=rollout_graph)
+    rollout.compile_fused_ops(seed)
     start = time.perf_counter()
     rollout.reset(seed)
     records = rollout.run(progress=progress, on_progress=on_progress)

@@ -176,6 +176,7 @@ class WarpBatchEnv:
         self._rngs: list[np.random.Generator | None] = [None] * self.nworld
         self._extras: dict[str, torch.Tensor] = {}
         self.state: TaskState = {}
+        self._has_reset = False
         self.t = torch.zeros(self.nworld, dtype=torch.int64, device=self.device)
         self.obs = torch.zeros(self.nworld, task.obs_dim, dtype=torch.float32, device=self.device)
         self.dict_observations = bool(dict_observations)
@@ -318,6 +319,7 @@ class WarpBatchEnv:
                 self._extras[name][index] = values
             fresh = self.task.initial_state(self.sim, self._extras)
             reset = self._reset_mask
+            self._has_reset = True
             if self.state:
                 _update_state(self.state, reset, fresh)
             else:  # copies: later steps update the state in place, never a tensor the task handed out
@@ -446,6 +448,18 @@ class WarpBatchEnv:
         self._update_obs_dict(observed)
         return StepOutput(obs=observed, reward=reward, terminated=terminated, truncated=truncated, success=success,
                           nonfinite=nonfinite, overflow=overflow, obs_dict=self.obs_dict)
+
+    def compile_fused_ops(self) -> StepOutput:
+        """With ``fuse_ops``, compile the fused torch work of a step now rather than in the first step: one step in
+        which every world is inactive and the physics is skipped, which changes nothing (inactive worlds are put
+        back as they were; the kitchen's noise stream is indexed by the step counter, which stays). Call it after
+        :meth:`reset` (the step reads the reset state); returns that step's output, all of it zero or unchanged."""
+        if not self._has_reset:
+            raise RuntimeError("call reset() before compile_fused_ops()")
+        with self.stream_scope():
+            inactive = torch.zeros(self.nworld, dtype=torch.bool, device=self.device)
+            action = torch.zeros(self.nworld, self.task.act_dim, dtype=torch.float32, device=self.device)
+            return self._step_body(action, inactive, lambda: None)
 
     def _pre_physics(self, action: torch.Tensor) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """Save the state the step may have to restore, map the action to ``ctrl``, note what the reward needs."""

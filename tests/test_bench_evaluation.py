@@ -1,5 +1,4 @@
-"""The evaluation benchmark's measuring helpers: physics timed along the evaluation's own trajectories, and the
-untimed warm-up that stops early."""
+"""The evaluation benchmark's physics timing along the evaluation's own trajectories."""
 
 from __future__ import annotations
 
@@ -48,11 +47,3 @@ def test_physics_is_timed_once_per_batch_step_and_the_env_is_left_as_it_was() ->
     assert len(spans) == policy.calls - 1 == -(-batch_steps // _SYNC_EVERY) * _SYNC_EVERY
     assert all(ms > 0 for ms in spans)
     assert WarpBatchEnv._physics is launch_physics
-
-
-def test_warm_up_stops_after_its_first_progress_reports() -> None:
-    bench = load_bench()
-    policy = CountingPolicy()
-    bench.warm_up({"p": policy}, bench.get_task("hopper"), 2, 200, {"device": "cpu", "progress": False})
-    # a report at every host sync (every 8 steps from step 0): it stops long before the 200-step limit
-    assert 0 < policy.calls <= _SYNC_EVERY * (bench.WARM_UP_REPORTS - 1) + 1

@@ -269,3 +269,36 @@ def test_fused_env_steps_give_the_same_episodes() -> None:
     assert [r.length for r in fused.records] == [r.length for r in plain.records]
     np.testing.assert_allclose([r.episode_return for r in fused.records],
                                [r.episode_return for r in plain.records], rtol=1e-5)
+
+
+def test_fused_ops_compile_before_the_run_and_change_nothing() -> None:
+    import torch._dynamo.utils as dynamo_utils
+
+    task = get_task("hopper")
+    adapters = [PolicyAdapter(hopper_policy(), "p")]
+    plain = WarpRollout(task, adapters, 3, device="cpu", max_episode_steps=30)
+    plain.reset(0)
+    expected = plain.run(progress=False)
+
+    fused = WarpRollout(task, adapters, 3, device="cpu", max_episode_steps=30, fuse_ops=True)
+    with pytest.raises(RuntimeError, match="reset"):
+        fused.env.compile_fused_ops()
+    init_before = fused.init_seconds
+    fused.compile_fused_ops(0)
+    assert fused.init_seconds > init_before
+    env = fused.env
+    state_before = {name: view.clone() for name, view in env._state_views.items()}
+    obs_before, t_before = env.obs.clone(), env.t.clone()
+    out = env.compile_fused_ops()  # compiled now: an inactive step leaves every world as it was
+    assert not out.reward.any() and not out.terminated.any() and not out.truncated.any()
+    for name, view in env._state_views.items():
+        torch.testing.assert_close(view, state_before[name], rtol=0, atol=0)
+    assert torch.equal(env.obs, obs_before) and torch.equal(env.t, t_before)
+
+    graphs = dict(dynamo_utils.counters["stats"]).get("unique_graphs", 0)
+    fused.reset(0)
+    records = fused.run(progress=False)
+    assert dict(dynamo_utils.counters["stats"]).get("unique_graphs", 0) == graphs  # nothing compiled in the run
+    assert [r.length for r in records[0]] == [r.length for r in expected[0]]
+    np.testing.assert_allclose([r.episode_return for r in records[0]], [r.episode_return for r in expected[0]],
+                               rtol=1e-5)
