@@ -242,6 +242,24 @@ def test_float16_copies_are_evaluated_and_published_as_they_ship(suite, data, tm
     assert half["suite_eval"]["checkpoint_files"] != single["suite_eval"]["checkpoint_files"]
     assert {p.status for p in evaluate_suite(out, storage_dtype="float16", **EVAL).policies} == {"skipped"}
 
+    # the report of the float16 copies reads their evaluations, and only theirs
+    import shutil
+
+    halves = tmp_path / "halves"
+    shutil.copytree(out, halves)
+    for run in RUNS:
+        shutil.rmtree(halves / run / "eval")
+    assert build_report(halves).rows == []
+    report = build_report(halves, storage_dtype="float16")
+    assert report.storage_dtype == "float16" and "float16 slim copies" in report.notes[0]
+    expected = [read_eval(out / run / "eval-float16" / "actor.json")["summary"]["scores"]["d4rl"]["mean"]
+                for run in RUNS[:2]]
+    assert report.rows[0].actor.mean == pytest.approx(statistics.fmean(expected))
+    md = tmp_path / "half.md"
+    assert main(["suite-report", str(halves), "--storage-dtype", "float16", "--out-md", str(md)]) == 0
+    assert "float16 slim copies (eval-float16/)" in md.read_text()
+    capsys.readouterr()
+
     # a copy that no longer matches its run's checkpoint is cut again
     run = next(r for r in read_suite(out, "float16") if r.name == RUNS[2])
     config_path = run.checkpoint_dir / "config.json"

@@ -43,6 +43,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out-md", default=None, help="write the Markdown table here")
     p.add_argument("--out-png", default=None, help="write the bar chart (PNG) here")
     p.add_argument("--out-json", default=None, help="write the aggregate as JSON here")
+    p.add_argument("--storage-dtype", default="float32", choices=["float32", "float16"],
+                   help="float16: the scores of the runs' float16 slim copies (yoeo suite-evaluate --storage-dtype "
+                        "float16), as suite-publish --slim --storage-dtype float16 ships them")
     p.set_defaults(func=cmd_suite_report)
 
     p = subparsers.add_parser(
@@ -88,7 +91,7 @@ def cmd_suite_evaluate(args: argparse.Namespace) -> int:
 def cmd_suite_report(args: argparse.Namespace) -> int:
     from .suite_report import build_report, write_report
 
-    report = build_report(args.out)
+    report = build_report(args.out, storage_dtype=args.storage_dtype)
     print(report.markdown(), end="")
     for path in write_report(report, args.out_md, args.out_png, args.out_json):
         print(f"wrote {path}", file=sys.stderr)

@@ -190,6 +190,7 @@ class SuiteReport:
     rows: list[ReportRow]
     notes: list[str]
     settings: list[dict[str, Any]]
+    storage_dtype: str = "float32"  # the evaluated copies' tensor storage (float16: the slim copies)
 
     def markdown(self) -> str:
         """The table with a header line and the notes."""
@@ -212,7 +213,7 @@ class SuiteReport:
 
     def to_dict(self) -> dict[str, Any]:
         return {"out_dir": str(self.out_dir), "rows": [r.to_dict() for r in self.rows], "notes": list(self.notes),
-                "settings": list(self.settings)}
+                "settings": list(self.settings), "storage_dtype": self.storage_dtype}
 
     def plot(self, path: str | os.PathLike[str]) -> Path:
         """A bar chart (data, BC, YOEO pi_phi, YOEO pi~ per dataset; error bars: std over seeds; the paper's
@@ -297,14 +298,19 @@ def _run_steps(run_config: Mapping[str, Any], algorithm: str) -> Any:
     return [(run_config.get("value") or {}).get("steps"), (run_config.get("action_value") or {}).get("steps")]
 
 
-def build_report(out_dir: str | os.PathLike[str]) -> SuiteReport:
+def build_report(out_dir: str | os.PathLike[str], storage_dtype: str = "float32") -> SuiteReport:
     """Read every run's ``eval/*.json`` and ``eval/dataset.json`` and aggregate them per dataset.
 
+    ``storage_dtype="float16"`` reads the evaluations of the runs' float16 slim copies (``eval-float16/``, written
+    by ``yoeo suite-evaluate --storage-dtype float16``): the scores of what ``suite-publish --slim
+    --storage-dtype float16`` ships.
+
     Raises:
-        SuiteEvalError: not a suite directory.
+        SuiteEvalError: not a suite directory, or an unknown storage dtype.
     """
     out = Path(out_dir)
-    runs = read_suite(out)
+    runs = read_suite(out, storage_dtype)
+    results_dir = runs[0].eval_dir.name if runs else "eval"
     grouped: dict[str, dict[str, list[tuple[str, float]]]] = {}
     info: dict[str, dict[str, Any]] = {}
     steps: dict[str, dict[str, list[Any]]] = {}
@@ -359,7 +365,7 @@ def build_report(out_dir: str | os.PathLike[str]) -> SuiteReport:
         if row.data_score is not None and not str(row.data_score_source or "").startswith("manifest"):
             notes.append(f"data score of `{row.dataset}`: {row.data_score_source}")
     if unevaluated:
-        notes.insert(0, f"not evaluated yet (no eval/*.json): {', '.join(unevaluated)}")
+        notes.insert(0, f"not evaluated yet (no {results_dir}/*.json): {', '.join(unevaluated)}")
     if settings:
         described = "; ".join(f"{s.get('episodes')} episodes, backend {s.get('backend')}, eval seed {s.get('seed')}"
                               + (f", episode limit {s['max_episode_steps']}" if s.get("max_episode_steps") else "")
@@ -367,8 +373,11 @@ def build_report(out_dir: str | os.PathLike[str]) -> SuiteReport:
         notes.insert(0, ("evaluation: " if len(settings) == 1 else "MIXED evaluation settings: ") + described)
         if any(s.get("max_episode_steps") for s in settings):
             notes.append("a shortened episode limit makes the scores incomparable with D4RL's and the paper's")
+    if storage_dtype != "float32":
+        notes.insert(0, f"scores of the runs' {storage_dtype} slim copies ({results_dir}/), as "
+                        f"`yoeo suite-publish --slim --storage-dtype {storage_dtype}` publishes them")
     notes += [PAPER_NOTE, DATA_NOTE]
-    return SuiteReport(out, rows, notes, settings)
+    return SuiteReport(out, rows, notes, settings, storage_dtype)
 
 
 def _stat(pairs: Sequence[tuple[str, float]]) -> SeedStat:
