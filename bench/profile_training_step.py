@@ -70,6 +70,8 @@ def main() -> None:
                         help="compile the losses with Inductor's matmul autotuning off and/or on")
     parser.add_argument("--blas", nargs="+", default=["default"], choices=["default", "cublas", "cublaslt"],
                         help="torch's preferred BLAS library for the matmuls (torch.backends.cuda.preferred_blas_library)")
+    parser.add_argument("--weight-grad-splits", type=int, nargs="+", default=[1],
+                        help="YOEOConfig.weight_grad_splits values to profile (row blocks of the weight gradients)")
     parser.add_argument("--steps", type=int, default=20, help="profiled steps per row")
     parser.add_argument("--timed-steps", type=int, default=1000, help="steps timed for each row's wall time")
     parser.add_argument("--json", default=None)
@@ -80,9 +82,10 @@ def main() -> None:
     torch.manual_seed(0)
     sampler = NStepSampler(random_dataset(args.obs_dim, args.act_dim, 200_000), device=device)
     rows = []
-    for precision, autotune, blas in [(p, a, b) for a in args.autotune for p in args.tf32 for b in args.blas]:
+    variants = [(p, a, b, k) for a in args.autotune for p in args.tf32 for b in args.blas for k in args.weight_grad_splits]
+    for precision, autotune, blas, splits in variants:
         with cuda_matmul_tf32(precision == "on"), preferred_blas(blas):
-            learner = YOEOLearner(args.obs_dim, args.act_dim, YOEOConfig()).to(device)
+            learner = YOEOLearner(args.obs_dim, args.act_dim, YOEOConfig(weight_grad_splits=splits)).to(device)
             learner.make_optimizers(capturable=True)
             if not args.no_compile:
                 learner.compile_losses(autotune=autotune == "on")
@@ -90,17 +93,18 @@ def main() -> None:
                 step = CapturedStep(training_step(learner, sampler, 100, stage_name), capture=True)
                 wall_ms = timed(step, args.timed_steps, device)
                 kernels, kernel_us, top = kernel_table(step, args.steps)
-                rows.append({"tf32": precision, "autotune": autotune, "blas": blas, "stage": stage, "wall_ms": wall_ms, "kernels": kernels,
+                rows.append({"tf32": precision, "autotune": autotune, "blas": blas, "splits": splits, "stage": stage, "wall_ms": wall_ms, "kernels": kernels,
                              "kernel_us": kernel_us, "top": top})
     print(f"\nYOEO step profile, {torch.cuda.get_device_name(device)}, torch {torch.__version__}, "
           f"compiled losses: {not args.no_compile}, CUDA graph\n")
-    print("| stage | TF32 | autotuned | BLAS | wall ms/step | kernels/step | kernel time us/step | gaps us/step |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| stage | TF32 | autotuned | BLAS | weight-grad splits | wall ms/step | kernels/step | kernel time us/step | "
+          "gaps us/step |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['stage']} | {r['tf32']} | {r['autotune']} | {r['blas']} | {r['wall_ms']:.3f} | {r['kernels']} | {r['kernel_us']:.0f} | "
+        print(f"| {r['stage']} | {r['tf32']} | {r['autotune']} | {r['blas']} | {r['splits']} | {r['wall_ms']:.3f} | {r['kernels']} | {r['kernel_us']:.0f} | "
               f"{r['wall_ms'] * 1e3 - r['kernel_us']:.0f} |")
     for r in rows:
-        print(f"\n{r['stage']}, TF32 {r['tf32']}, autotuned {r['autotune']}, BLAS {r['blas']}: costliest kernels (us per step, launches per step)")
+        print(f"\n{r['stage']}, TF32 {r['tf32']}, autotuned {r['autotune']}, BLAS {r['blas']}, splits {r['splits']}: costliest kernels (us per step, launches per step)")
         for name, us, n in r["top"]:
             print(f"  {us:7.1f}  x{n:<3} {name[:110]}")
     if args.json:

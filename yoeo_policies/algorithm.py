@@ -17,7 +17,7 @@ from torch import nn
 
 from .config import YOEOConfig
 from .data.nstep import NStepBatch, NStepSampler
-from .nn import ActionValueEnsemble, DeterministicActor, QuantileValueEnsemble, kernels_and_biases
+from .nn import ActionValueEnsemble, DeterministicActor, QuantileValueEnsemble, kernels_and_biases, set_weight_grad_splits
 
 
 def quantile_huber_loss(
@@ -70,6 +70,7 @@ class YOEOLearner(nn.Module):
         self.value_target = copy.deepcopy(self.value).requires_grad_(False)
         self.q = ActionValueEnsemble(obs_dim, act_dim, qc.ensemble_size, qc.hidden)
         self.actor = DeterministicActor(obs_dim, act_dim, ac.hidden)
+        set_weight_grad_splits(self, config.weight_grad_splits)
         self._optimizers: dict[str, torch.optim.Optimizer] = {}
         self._optimizer_steps: dict[str, Callable[[], object]] = {}
         self._compiled_updates = False

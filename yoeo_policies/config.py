@@ -91,6 +91,7 @@ class YOEOConfig:
     capture: Literal["auto", "cuda-graph", "none"] = "auto"  # CUDA-graph the training step on CUDA
     compile_losses: bool | Literal["auto"] = "auto"  # torch.compile the losses; "auto": on CUDA (faster there)
     tf32: bool = True  # CUDA float32 matmuls on TF32 tensor cores, as TensorFlow (the authors') does by default
+    weight_grad_splits: int = 1  # row blocks of the ensembles' weight-gradient matmuls (GPU occupancy; same maths)
     log_interval: int = 1000  # steps between logged metrics
     diagnostics_states: int = 5000  # dataset states used for the Monte-Carlo diagnostics
 
@@ -126,6 +127,8 @@ class YOEOConfig:
             (self.compile_losses in ("auto", True, False), "compile_losses must be 'auto', true or false"),
             (self.value.steps >= 0 and self.action_value.steps >= 0, "steps must be >= 0"),
             (self.log_interval >= 1, "log_interval must be >= 1"),
+            (isinstance(self.weight_grad_splits, int) and not isinstance(self.weight_grad_splits, bool)
+             and self.weight_grad_splits >= 1, "weight_grad_splits must be an integer >= 1"),
         ]
         for ok, message in checks:
             if not ok:

@@ -2,7 +2,7 @@
 
 from .action_value import ActionValueEnsemble
 from .actor import DeterministicActor
-from .ensemble import EnsembleLinear, EnsembleMLP, kernels_and_biases
+from .ensemble import EnsembleLinear, EnsembleMLP, kernels_and_biases, set_weight_grad_splits, weight_grad_splits_for
 from .value_distribution import QuantileValueEnsemble
 
 __all__ = [
@@ -12,4 +12,6 @@ __all__ = [
     "EnsembleMLP",
     "QuantileValueEnsemble",
     "kernels_and_biases",
+    "set_weight_grad_splits",
+    "weight_grad_splits_for",
 ]

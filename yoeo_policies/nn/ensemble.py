@@ -15,15 +15,59 @@ ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
 }
 
 
+MIN_ROWS_PER_SPLIT = 128  # a weight-gradient split over fewer batch rows than this costs more than it spreads
+
+
+def weight_grad_splits_for(rows: int, max_splits: int) -> int:
+    """How many parts the ``rows`` of a batch are split into for the weight gradient: the largest divisor of
+    ``rows`` up to ``max_splits`` that leaves at least :data:`MIN_ROWS_PER_SPLIT` rows per part (1: no split)."""
+    for splits in range(max(1, max_splits), 1, -1):
+        if rows % splits == 0 and rows // splits >= MIN_ROWS_PER_SPLIT:
+            return splits
+    return 1
+
+
+class _SplitWeightGradBmm(torch.autograd.Function):
+    """``bmm(x, weight)`` whose weight gradient sums ``splits`` partial products over row blocks of the batch.
+
+    ``dW_e = x_e^T g_e`` reduces over the batch rows. For the ensembles' small layers (256x256 and smaller, a few
+    thousand rows per member) one batched matmul has too few output tiles to occupy a GPU, each tile looping over
+    every row; as ``E * splits`` matmuls over ``rows / splits`` rows each, then a sum, it spreads over more of the
+    GPU. The result is the same gradient summed in another order.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, splits: int) -> torch.Tensor:  # type: ignore[override]
+        ctx.save_for_backward(x, weight)
+        ctx.splits = splits
+        return torch.bmm(x, weight)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:  # type: ignore[override]
+        x, weight = ctx.saved_tensors
+        grad_x = torch.bmm(grad, weight.transpose(1, 2)) if ctx.needs_input_grad[0] else None
+        grad_weight = None
+        if ctx.needs_input_grad[1]:
+            members, rows, fan_in = x.shape
+            splits, fan_out = ctx.splits, grad.shape[-1]
+            parts = torch.bmm(x.reshape(members * splits, rows // splits, fan_in).transpose(1, 2),
+                              grad.reshape(members * splits, rows // splits, fan_out))
+            grad_weight = parts.view(members, splits, fan_in, fan_out).sum(dim=1)
+        return grad_x, grad_weight, None
+
+
 class EnsembleLinear(nn.Module):
     """``E`` independent affine maps applied to an ``(E, B, in)`` batch in one batched matmul.
 
     Kernels are Glorot-uniform and biases zero, as Keras ``Dense`` (the authors' code) initialises them.
+    ``weight_grad_splits > 1`` computes the weight gradient in up to that many row blocks
+    (:func:`weight_grad_splits_for`), a GPU occupancy switch that leaves the maths unchanged.
     """
 
     def __init__(self, ensemble_size: int, in_features: int, out_features: int) -> None:
         super().__init__()
         self.ensemble_size, self.in_features, self.out_features = ensemble_size, in_features, out_features
+        self.weight_grad_splits = 1
         self.weight = nn.Parameter(torch.empty(ensemble_size, in_features, out_features))
         self.bias = nn.Parameter(torch.zeros(ensemble_size, 1, out_features))
         self.reset_parameters()
@@ -37,6 +81,9 @@ class EnsembleLinear(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # bmm then add rather than baddbmm: baddbmm first copies the broadcast bias into its output (a kernel
         # per layer), while a separate add fuses with the activation that follows under torch.compile.
+        splits = weight_grad_splits_for(x.shape[1], self.weight_grad_splits)
+        if splits > 1 and torch.is_grad_enabled() and self.weight.requires_grad:
+            return _SplitWeightGradBmm.apply(x, self.weight, splits) + self.bias
         return torch.bmm(x, self.weight) + self.bias
 
     def extra_repr(self) -> str:
@@ -70,6 +117,15 @@ class EnsembleMLP(nn.Module):
         for i, layer in enumerate(self.layers):  # (slicing a ModuleList builds a new one at every call)
             x = layer(x) if i == last else self.activation(layer(x))
         return x.reshape(*lead, x.shape[-1])
+
+
+def set_weight_grad_splits(module: nn.Module, max_splits: int) -> None:
+    """Set ``weight_grad_splits`` of every :class:`EnsembleLinear` in ``module``."""
+    if isinstance(max_splits, bool) or not isinstance(max_splits, int) or max_splits < 1:
+        raise ValueError(f"weight_grad_splits must be an integer >= 1, got {max_splits!r}")
+    for layer in module.modules():
+        if isinstance(layer, EnsembleLinear):
+            layer.weight_grad_splits = max_splits
 
 
 def kernels_and_biases(module: nn.Module) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
