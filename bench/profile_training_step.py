@@ -42,7 +42,8 @@ def preferred_blas(name: str) -> Iterator[None]:
 
 
 def kernel_table(step, steps: int) -> tuple[int, float, list[tuple[str, float, int]]]:
-    """Profile ``steps`` calls of ``step``; returns (kernels per step, kernel us per step, top kernels)."""
+    """Profile ``steps`` calls of ``step``; returns (kernels per step, kernel us per step, every kernel as
+    (name, us per step, launches per step), costliest first)."""
     torch.cuda.synchronize()
     with profile(activities=[ProfilerActivity.CUDA]) as prof:
         for _ in range(steps):
@@ -54,9 +55,9 @@ def kernel_table(step, steps: int) -> tuple[int, float, list[tuple[str, float, i
             per_name[event.name].append(event.device_time)
     count = sum(len(v) for v in per_name.values())
     total = sum(sum(v) for v in per_name.values())
-    top = sorted(((name, sum(v) / steps, len(v) // steps) for name, v in per_name.items()),
-                 key=lambda row: -row[1])[:10]
-    return count // steps, total / steps, top
+    by_name = sorted(((name, sum(v) / steps, len(v) // steps) for name, v in per_name.items()),
+                 key=lambda row: -row[1])
+    return count // steps, total / steps, by_name
 
 
 def main() -> None:
@@ -92,9 +93,9 @@ def main() -> None:
             for stage_name, stage in (("stage1", "stage 1"), ("stage2", "stage 2")):
                 step = CapturedStep(training_step(learner, sampler, 100, stage_name), capture=True)
                 wall_ms = timed(step, args.timed_steps, device)
-                kernels, kernel_us, top = kernel_table(step, args.steps)
+                kernels, kernel_us, by_name = kernel_table(step, args.steps)
                 rows.append({"tf32": precision, "autotune": autotune, "blas": blas, "splits": splits, "stage": stage, "wall_ms": wall_ms, "kernels": kernels,
-                             "kernel_us": kernel_us, "top": top})
+                             "kernel_us": kernel_us, "kernels_by_name": by_name})
     print(f"\nYOEO step profile, {torch.cuda.get_device_name(device)}, torch {torch.__version__}, "
           f"compiled losses: {not args.no_compile}, CUDA graph\n")
     print("| stage | TF32 | autotuned | BLAS | weight-grad splits | wall ms/step | kernels/step | kernel time us/step | "
@@ -105,7 +106,7 @@ def main() -> None:
               f"{r['wall_ms'] * 1e3 - r['kernel_us']:.0f} |")
     for r in rows:
         print(f"\n{r['stage']}, TF32 {r['tf32']}, autotuned {r['autotune']}, BLAS {r['blas']}, splits {r['splits']}: costliest kernels (us per step, launches per step)")
-        for name, us, n in r["top"]:
+        for name, us, n in r["kernels_by_name"][:10]:
             print(f"  {us:7.1f}  x{n:<3} {name[:110]}")
     if args.json:
         with open(args.json, "w") as handle:
