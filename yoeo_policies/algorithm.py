@@ -17,7 +17,8 @@ from torch import nn
 
 from .config import YOEOConfig
 from .data.nstep import NStepBatch, NStepSampler
-from .nn import ActionValueEnsemble, DeterministicActor, QuantileValueEnsemble, kernels_and_biases, set_weight_grad_splits
+from .nn import (ActionValueEnsemble, DeterministicActor, QuantileValueEnsemble, kernels_and_biases,
+                 set_weight_grad_splits)
 
 
 def quantile_huber_loss(
