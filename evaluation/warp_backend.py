@@ -20,7 +20,8 @@ from evaluation.warp_env import WarpBatchEnv, compiled_if, overflow_names
 _SYNC_EVERY = 8
 #: Whether ``rollout_graph=None`` records the loop step of policies that declare themselves capturable. On since
 #: the recorded loop matched the eager loop on an H100 (2026-12-14: the CUDA test over 40 steps, and the mean
-#: returns of the eight tasks' benchmark rows with and without it). Its first version, run on an H100 the day
+#: returns of the benchmark rows with and without it on seven tasks; Pen's vary as much between batch sizes of one
+#: loop as between the loops). Its first version, run on an H100 the day
 #: before, let the buffers the graph reads its observations from be freed and reused by the host's every-8-step
 #: checks, which corrupted the first worlds' observations.
 RECORD_DECLARED_BY_DEFAULT = True

@@ -10,7 +10,7 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
-from .checkpoint import CheckpointError
+from .checkpoint import STORAGE_DTYPES, CheckpointError
 
 
 def _registry_errors() -> tuple[type[BaseException], ...]:
@@ -233,7 +233,7 @@ def add_commands(subparsers: Any) -> None:
     p.add_argument("--slim-modules", default=None,
                    help="with --slim, for YOEO: comma-separated networks to keep, among q and actor (default "
                         "q,actor; 'actor' for an actor-only revision)")
-    p.add_argument("--storage-dtype", default="float32", choices=["float32", "float16"],
+    p.add_argument("--storage-dtype", default="float32", choices=list(STORAGE_DTYPES),
                    help="with --slim: float16 stores the networks in half precision (half the size, loaded as "
                         "float32); --evaluate then scores the float16 copy that is published")
     p.set_defaults(func=_guarded(cmd_publish))

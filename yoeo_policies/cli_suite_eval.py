@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .checkpoint import STORAGE_DTYPES
 from .suite_eval import SuiteEvalError
 
 
@@ -29,7 +30,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", action="append", default=[], metavar="OLD=NEW",
                    help="load dataset spec NEW where the plan recorded OLD (repeatable), e.g. a pack moved elsewhere")
     p.add_argument("--num-envs", type=int, default=None, help="gymnasium backend: sub-environments")
-    p.add_argument("--storage-dtype", default="float32", choices=["float32", "float16"],
+    p.add_argument("--storage-dtype", default="float32", choices=list(STORAGE_DTYPES),
                    help="float16: evaluate each run's float16 slim copy (cut into OUT/<run>/checkpoint-float16, "
                         "results in eval-float16/), for suite-publish --slim --storage-dtype float16")
     p.add_argument("--no-progress", action="store_true")
@@ -43,7 +44,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out-md", default=None, help="write the Markdown table here")
     p.add_argument("--out-png", default=None, help="write the bar chart (PNG) here")
     p.add_argument("--out-json", default=None, help="write the aggregate as JSON here")
-    p.add_argument("--storage-dtype", default="float32", choices=["float32", "float16"],
+    p.add_argument("--storage-dtype", default="float32", choices=list(STORAGE_DTYPES),
                    help="float16: the scores of the runs' float16 slim copies (yoeo suite-evaluate --storage-dtype "
                         "float16), as suite-publish --slim --storage-dtype float16 ships them")
     p.set_defaults(func=cmd_suite_report)
@@ -58,7 +59,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--org", default="yoeo", help="organisation part of the ids (default yoeo)")
     p.add_argument("--slim", action="store_true", help="publish slim checkpoints (no value ensemble/optimiser state)")
     p.add_argument("--runs", nargs="+", default=None, metavar="NAME", help="only these runs")
-    p.add_argument("--storage-dtype", default="float32", choices=["float32", "float16"],
+    p.add_argument("--storage-dtype", default="float32", choices=list(STORAGE_DTYPES),
                    help="with --slim: float16 publishes each run's float16 copy (half the size) with that copy's "
                         "own evaluations (yoeo suite-evaluate --storage-dtype float16)")
     p.set_defaults(func=cmd_suite_publish)

@@ -83,9 +83,10 @@ class EnsembleLinear(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # bmm then add rather than baddbmm: baddbmm first copies the broadcast bias into its output (a kernel
         # per layer), while a separate add fuses with the activation that follows under torch.compile.
-        splits = weight_grad_splits_for(x.shape[1], self.weight_grad_splits)
-        if splits > 1 and torch.is_grad_enabled() and self.weight.requires_grad:
-            return _SplitWeightGradBmm.apply(x, self.weight, splits) + self.bias
+        if self.weight_grad_splits > 1 and torch.is_grad_enabled() and self.weight.requires_grad:
+            splits = weight_grad_splits_for(x.shape[1], self.weight_grad_splits)
+            if splits > 1:
+                return _SplitWeightGradBmm.apply(x, self.weight, splits) + self.bias
         return torch.bmm(x, self.weight) + self.bias
 
     def extra_repr(self) -> str:
