@@ -192,6 +192,11 @@ def test_publish_round_trip(suite, data, tmp_path, monkeypatch):
     assert results["policy"] == f"{RUNS[0]}/nonparametric"
     assert [s["run"] for s in results["suite"]["seeds"]] == list(RUNS[:2])
     card = (revision / "README.md").read_text()
+    # published files name the suite, not this machine's directories
+    full = json.loads((revision / "config.json").read_text())["full_checkpoint"]
+    assert full["path"] == f"out/{RUNS[0]}/checkpoint" and f"`out/{RUNS[0]}/checkpoint`" in card
+    assert results["suite_eval"]["dataset_spec"] == "pack:pack"
+    assert str(out.parent) not in card and str(out.parent) not in (revision / "eval_results.json").read_text()
     assert "yoeo datasets generate yoeo-gen/hopper/medium-v0 --tiny" in card
     assert "Default policy: the non-parametric policy" in card and f"`{RUNS[1]}`" in card
 
@@ -201,6 +206,17 @@ def test_publish_round_trip(suite, data, tmp_path, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "no-minari"))
     with pytest.raises(DatasetError, match="yoeo datasets generate yoeo-gen/hopper/medium-v0 --tiny"):
         load_policy(yoeo_id, registry_dir=registry)
+
+
+def test_published_dataset_specs_name_no_directories():
+    from yoeo_policies.suite_publish import portable_dataset_spec
+
+    assert portable_dataset_spec("pack:/tmp/packs/hopper-expert") == "pack:hopper-expert"
+    assert portable_dataset_spec("pack:packs/hopper-expert/") == "pack:hopper-expert"
+    assert portable_dataset_spec("/data/d4rl/hopper-medium-v2.hdf5") == "hopper-medium-v2.hdf5"
+    assert portable_dataset_spec("~/d4rl/hopper-medium-v2.hdf5") == "hopper-medium-v2.hdf5"
+    assert portable_dataset_spec("yoeo-gen/hopper/medium-v0") == "yoeo-gen/hopper/medium-v0"
+    assert portable_dataset_spec(None) is None
 
 
 def test_bad_input_is_refused_clearly(suite, tmp_path, capsys):
@@ -275,6 +291,8 @@ def test_float16_copies_are_evaluated_and_published_as_they_ship(suite, data, tm
     capsys.readouterr()
     entry = Registry(registry).resolve("yoeo/hopper-medium-tiny-gen")
     assert entry.contents["storage_dtype"] == "float16"
+    assert read_config(entry.path)["full_checkpoint"]["path"] == f"out/{RUNS[0]}/checkpoint", "as the copy was cut"
+    assert str(out.parent) not in entry.model_card.read_text()
     published = entry.read_eval_results()
     assert published["suite"]["storage_dtype"] == "float16"
     assert published["summary"] == read_eval(out / RUNS[0] / "eval-float16" / "nonparametric.json")["summary"]

@@ -837,6 +837,7 @@ def slim_checkpoint(
     destination: str | os.PathLike[str],
     modules: Sequence[str] | None = None,
     storage_dtype: str = "float32",
+    source_label: str | None = None,
 ) -> Path:
     """Write a slim copy of a checkpoint: only the networks its policies need, no optimiser state, atomically.
 
@@ -855,6 +856,8 @@ def slim_checkpoint(
         storage_dtype: ``"float32"`` keeps the tensors bit for bit; ``"float16"`` rounds them to half precision
             (half the size; recorded as ``"storage_dtype"``, loaded back as float32). The rounding moves a policy's
             actions slightly (the non-parametric policy may pick another candidate): score the copy, not the source.
+        source_label: how ``"full_checkpoint"`` names the source instead of its path (e.g. a path relative to a
+            suite directory, so that a published copy names no machine's directories).
 
     Returns:
         the destination, verified to load.
@@ -900,7 +903,8 @@ def slim_checkpoint(
     tensors = _stored_as(tensors, storage_dtype, source)
     full = config.get("full_checkpoint")
     if not isinstance(full, Mapping):
-        full = {"path": _display_path(source), "files": config["files"], "versions": config.get("versions")}
+        full = {"path": source_label or _display_path(source), "files": config["files"],
+                "versions": config.get("versions")}
     entries = {key: value for key, value in config.items()
                if key not in ("format", "versions", "optimizer", "files", "storage_dtype")}
     if storage_dtype != "float32":

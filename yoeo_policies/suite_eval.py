@@ -95,6 +95,12 @@ class SuiteRun:
         return self.run_dir / (EVAL_DIR if self.storage_dtype == "float32" else f"{EVAL_DIR}-{self.storage_dtype}")
 
     @property
+    def checkpoint_label(self) -> str:
+        """``<suite>/<name>/checkpoint``: how published copies name the full checkpoint, relative to the suite's
+        parent directory (no machine's directories in shipped files)."""
+        return f"{self.run_dir.parent.name}/{self.name}/checkpoint"
+
+    @property
     def finished(self) -> bool:
         """The run wrote its final checkpoint."""
         return (self.trained_checkpoint_dir / "config.json").is_file() and (
@@ -113,7 +119,8 @@ class SuiteRun:
         current = (copy is not None and checkpoint_storage_dtype(copy) == self.storage_dtype
                    and (copy.get("full_checkpoint") or {}).get("files") == source.get("files"))
         if not current:
-            slim_checkpoint(self.trained_checkpoint_dir, self.checkpoint_dir, storage_dtype=self.storage_dtype)
+            slim_checkpoint(self.trained_checkpoint_dir, self.checkpoint_dir, storage_dtype=self.storage_dtype,
+                            source_label=self.checkpoint_label)
 
     @property
     def policy_kinds(self) -> tuple[str, ...]:

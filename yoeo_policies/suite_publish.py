@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from pathlib import PurePath
 from typing import Any, Mapping, Sequence
 
 from .registry import Registry, RegistryEntry
@@ -56,6 +57,20 @@ class PublishedPolicy:
     dataset: str
     status: str
     seeds: tuple[int, ...]
+
+
+def portable_dataset_spec(spec: Any) -> Any:
+    """A dataset spec as published: a pack or file path (``pack:/tmp/packs/hopper-medium``, ``/data/x.hdf5``)
+    reduced to its last component (``pack:hopper-medium``, ``x.hdf5``), so that no machine's directories ship;
+    Minari ids and anything else unchanged."""
+    if not isinstance(spec, str):
+        return spec
+    prefix, sep, rest = spec.partition(":")
+    if sep and prefix == "pack":
+        return f"pack:{PurePath(rest).name or rest}"
+    if PurePath(spec).is_absolute() or spec.startswith("~"):
+        return PurePath(spec).name
+    return spec
 
 
 def _score(payload: Mapping[str, Any] | None) -> float | None:
@@ -196,9 +211,13 @@ def publish_suite(
                                              seeds))
             continue
         payload = dict(payloads[default])
+        if isinstance(payload.get("suite_eval"), Mapping):
+            payload["suite_eval"] = {**payload["suite_eval"],
+                                     "dataset_spec": portable_dataset_spec(payload["suite_eval"].get("dataset_spec"))}
         payload["suite"] = block
         entry = registry.publish(chosen.checkpoint_dir, policy_id, payload, policy_kind=default, slim=slim,
-                                 storage_dtype=storage_dtype, card_notes=_card_notes(block, dataset, algorithm))
+                                 storage_dtype=storage_dtype, card_notes=_card_notes(block, dataset, algorithm),
+                                 source_label=chosen.checkpoint_label)
         published.append(PublishedPolicy(str(entry.id), chosen.name, algorithm, default, dataset, "published",
                                          seeds))
     return published
@@ -224,4 +243,4 @@ def published_table(policies: Sequence[PublishedPolicy]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["DEFAULT_KIND", "PublishedPolicy", "publish_suite", "published_table"]
+__all__ = ["DEFAULT_KIND", "PublishedPolicy", "portable_dataset_spec", "publish_suite", "published_table"]

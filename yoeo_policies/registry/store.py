@@ -516,6 +516,7 @@ class Registry:
         modules: Sequence[str] | None = None,
         storage_dtype: str = "float32",
         card_notes: Sequence[str] = (),
+        source_label: str | None = None,
     ) -> RegistryEntry:
         """Publish a checkpoint as a new revision, atomically.
 
@@ -541,6 +542,8 @@ class Registry:
                 scores of the float16 weights (``yoeo publish --evaluate`` scores the copy it publishes).
             card_notes: Markdown lines the model card shows after its evaluation section (e.g. results of other
                 seeds); a revision made later by :meth:`attach_results` does not carry them.
+            source_label: with ``slim``, how the revision's ``full_checkpoint`` record names the source checkpoint
+                (default its path, home as ``~``); a slim source keeps the name it records.
 
         Returns:
             the new, verified entry; the ``latest`` pointer names it.
@@ -620,7 +623,7 @@ class Registry:
                     _checkpoint_files(staging)
                 else:
                     slim_checkpoint(source, staging, modules=keep if algorithm == "yoeo" else None,
-                                    storage_dtype=storage_dtype)
+                                    storage_dtype=storage_dtype, source_label=source_label)
                     config, _ = _checkpoint_files(staging)
                 _verify_loadable(staging, algorithm)
                 if payload is not None:
