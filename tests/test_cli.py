@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 from yoeo_policies.cli import main
+from yoeo_policies.registry import Registry, shipped_registry_dir
 
 
 def test_train_demo_runs_end_to_end(tmp_path, capsys):
@@ -24,9 +25,12 @@ def test_quickstart_evaluates_the_shipped_pretrained_policy_and_its_baseline(tmp
     assert code == 0
     out = capsys.readouterr().out
     assert "yoeo-actor" in out and "bc" in out and "Hopper-v5" in out
-    assert "published: yoeo/hopper-medium-gen@r1 (nonparametric)" in out
-    assert "by policy: actor 15.0, nonparametric 20.1" in out
-    assert "published: yoeo/hopper-medium-gen-bc@r1 (bc)" in out
+    shipped = Registry(shipped_registry_dir(), read_only=True)
+    yoeo, bc = shipped.find("yoeo/hopper-medium-gen"), shipped.find("yoeo/hopper-medium-gen-bc")
+    assert f"published: {yoeo.id} (nonparametric)" in out and f"published: {bc.id} (bc)" in out
+    summary = yoeo.read_eval_results()["suite"]["summary"]
+    assert (f"by policy: actor {summary['actor']['mean']:.1f}, nonparametric {summary['nonparametric']['mean']:.1f}"
+            in out)
     results = json.loads((tmp_path / "eval_results.json").read_text())
     assert [r["summary"]["episodes"] for r in results["results"]] == [2, 2]
 

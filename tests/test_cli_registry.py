@@ -14,7 +14,7 @@ from yoeo_policies.algorithm import YOEOLearner
 from yoeo_policies.checkpoint import CheckpointMetadata, save_checkpoint
 from yoeo_policies.cli import main
 from yoeo_policies.config import YOEOConfig
-from yoeo_policies.registry import Registry
+from yoeo_policies.registry import Registry, shipped_registry_dir
 
 
 def hopper_checkpoint(directory: Path) -> Path:
@@ -64,7 +64,8 @@ def test_publish_with_evaluation_then_list(tmp_path: Path, registry_dir: Path, c
     assert [item["id"] for item in listed] == ["yoeo/hopper-tiny@bare"]
     assert main(["registry", "list", "--registry", str(registry_dir), "--latest", "--json"]) == 0
     with_shipped = [item["id"] for item in json.loads(capsys.readouterr().out)]
-    assert "yoeo/hopper-tiny@bare" in with_shipped and "yoeo/hopper-medium-gen@r1" in with_shipped
+    shipped = Registry(shipped_registry_dir(), read_only=True).find("yoeo/hopper-medium-gen")
+    assert "yoeo/hopper-tiny@bare" in with_shipped and str(shipped.id) in with_shipped
 
 
 def test_publish_attaches_a_results_file_and_reports_errors(tmp_path: Path, registry_dir: Path, capsys) -> None:
