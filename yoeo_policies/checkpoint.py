@@ -664,6 +664,13 @@ def storage_dtype(config: Mapping[str, Any], directory: str | os.PathLike[str] |
     return value
 
 
+def check_storage_dtype(value: Any) -> str:
+    """``value`` if it is one of :data:`STORAGE_DTYPES` (a dtype to store a slim copy in), else ``ValueError``."""
+    if value not in STORAGE_DTYPES:
+        raise ValueError(f"storage_dtype must be one of {', '.join(STORAGE_DTYPES)}, got {value!r}")
+    return value
+
+
 def read_model_tensors(directory: Path, config: Mapping[str, Any]) -> dict[str, torch.Tensor]:
     """The tensors of ``model.safetensors`` (checksum verified), each of the storage dtype ``config.json`` records.
 
@@ -867,8 +874,7 @@ def slim_checkpoint(
         ValueError: unknown or non-slim ``modules``, ``modules`` for a BC checkpoint, destination = source, an
             unknown ``storage_dtype``, or a tensor with values beyond float16's range.
     """
-    if storage_dtype not in STORAGE_DTYPES:
-        raise ValueError(f"storage_dtype must be one of {', '.join(STORAGE_DTYPES)}, got {storage_dtype!r}")
+    check_storage_dtype(storage_dtype)
     source = Path(source)
     if (source / "checkpoint").is_dir() and not (source / CONFIG_FILE).is_file():
         source = source / "checkpoint"

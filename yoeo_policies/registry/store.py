@@ -43,8 +43,8 @@ from ..bc import load_bc_checkpoint
 from ..checkpoint import (
     CONFIG_FILE,
     SLIM_MODULES,
-    STORAGE_DTYPES,
     CheckpointError,
+    check_storage_dtype,
     checkpoint_algorithm,
     checkpoint_contents,
     checkpoint_modules,
@@ -573,8 +573,7 @@ class Registry:
         policy_kind = _kind_for(algorithm, policy_kind, source)
         if modules is not None and not slim:
             raise ValueError("modules= chooses the networks of a slim revision; pass slim=True with it")
-        if storage_dtype not in STORAGE_DTYPES:
-            raise ValueError(f"storage_dtype must be one of {', '.join(STORAGE_DTYPES)}, got {storage_dtype!r}")
+        check_storage_dtype(storage_dtype)
         if storage_dtype != "float32" and not slim:
             raise ValueError(f"storage_dtype={storage_dtype!r} stores a slim revision in {storage_dtype}; pass "
                              "slim=True with it")
