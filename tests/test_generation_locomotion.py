@@ -187,6 +187,8 @@ def test_shipped_policies_generate_expert_data_but_not_medium_replay(tmp_path):
     work.mkdir(parents=True)
     data = generate("expert", work, 30)
     assert data.num_transitions == 30
-    assert data.metadata["behaviour_run"]["directory"] == str(L.SHIPPED_BEHAVIOUR_DIR / "Hopper-v5-seed0")
+    # recorded by its place in the package, not this machine's path (manifests are committed and shared)
+    assert data.metadata["behaviour_run"]["directory"] == \
+        "yoeo_policies:generation/manifests/locomotion/behaviour/Hopper-v5-seed0"
     with pytest.raises(MediumReplayMissingError, match="medium-replay archive"):
         generate("medium-replay", work, 30)

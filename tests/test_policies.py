@@ -21,6 +21,7 @@ from yoeo_policies.policies import (
     Critic,
     DatasetError,
     NonParametricPolicy,
+    UnverifiedDatasetWarning,
     policies_from_learner,
 )
 
@@ -304,6 +305,31 @@ def test_nonparametric_from_pretrained_finds_checks_or_asks_for_its_dataset(tmp_
         NonParametricPolicy.from_pretrained(directory)
     np.testing.assert_array_equal(NonParametricPolicy.from_pretrained(directory, dataset=dataset).act(obs),
                                   nonparametric.act(obs))
+
+
+def test_verify_dataset_false_accepts_only_another_generation_of_the_same_dataset(tmp_path: Path) -> None:
+    """A regeneration (same id and size, other values) is refused by default with the reason and the way out;
+    verify_dataset=False takes it with a warning and records it; another id or size is refused even then."""
+    trained_on, regenerated = toy_dataset(), toy_dataset(seed=9)
+    assert (regenerated.num_transitions, regenerated.sha256() != trained_on.sha256()) == (
+        trained_on.num_transitions, True)
+    _, nonparametric, _ = policies_from_learner(small_learner(), trained_on, "Toy-v0", OBS_SPACE, ACTION_SPACE)
+    directory = nonparametric.save_pretrained(tmp_path / "ckpt")
+    with pytest.raises(DatasetError, match=r"reproducible bit for bit only .* verify_dataset=False"):
+        NonParametricPolicy.from_pretrained(directory, dataset=regenerated)
+
+    with pytest.warns(UnverifiedDatasetWarning, match="another generation of the same dataset"):
+        policy = NonParametricPolicy.from_pretrained(directory, dataset=regenerated, verify_dataset=False)
+    assert policy.candidate_dataset.sha256 == regenerated.sha256()
+    assert policy.dataset_record.sha256 == trained_on.sha256()  # the training record is kept
+    obs = observations(5)
+    chosen = policy.select(torch.from_numpy(obs).float())
+    np.testing.assert_array_equal(policy.act(obs), regenerated.state_action_pairs()[1][chosen.numpy()])
+    assert NonParametricPolicy.from_pretrained(directory, dataset=trained_on).candidate_dataset is None
+
+    for wrong in (toy_dataset(seed=9, dataset_id="toy-other-v0"), toy_dataset(seed=9, episodes=3)):
+        with pytest.raises(DatasetError, match="accepts only another generation of the same dataset"):
+            NonParametricPolicy.from_pretrained(directory, dataset=wrong, verify_dataset=False)
 
 
 def test_nonparametric_from_pretrained_loads_a_local_minari_dataset(tmp_path: Path, monkeypatch) -> None:

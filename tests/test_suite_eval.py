@@ -198,6 +198,7 @@ def test_publish_round_trip(suite, data, tmp_path, monkeypatch):
     assert results["suite_eval"]["dataset_spec"] == "pack:pack"
     assert str(out.parent) not in card and str(out.parent) not in (revision / "eval_results.json").read_text()
     assert "yoeo datasets generate yoeo-gen/hopper/medium-v0 --tiny" in card
+    assert "verify_dataset=False" in card  # how to load a generation made on another machine
     assert "Default policy: the non-parametric policy" in card and f"`{RUNS[1]}`" in card
 
     assert main(["suite-publish", str(out), "--registry", str(registry), "--slim"]) == 0

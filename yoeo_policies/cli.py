@@ -250,7 +250,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from .registry import load_policy
 
-    policy = load_policy(args.policy, kind=args.policy_kind, device=_policy_device(args.backend))
+    unverified = {"verify_dataset": False} if args.unverified_dataset else {}
+    policy = load_policy(args.policy, kind=args.policy_kind, device=_policy_device(args.backend), **unverified)
     task = args.task or policy.env_id
     result = evaluation.evaluate(policy, task, episodes=args.episodes, backend=args.backend, seed=args.seed,
                                  output=args.out)
@@ -283,7 +284,10 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
 
     kinds = ["actor", "nonparametric"] if args.nonparametric else ["actor"]
     device = _policy_device(args.backend)
-    policies: dict[str, Any] = {f"yoeo-{kind}": load_policy(args.policy, kind=kind, device=device) for kind in kinds}
+    unverified = {"verify_dataset": False} if args.unverified_dataset else {}
+    policies: dict[str, Any] = {f"yoeo-{kind}": load_policy(args.policy, kind=kind, device=device,
+                                                            **(unverified if kind == "nonparametric" else {}))
+                                for kind in kinds}
     policies["bc"] = load_policy(_baseline_id(args.policy), kind="bc", device=device)
     task = next(iter(policies.values())).env_id
     print(f"[1/2] loaded {args.policy} ({', '.join(kinds)}) and {_baseline_id(args.policy)} for {task}")
@@ -376,6 +380,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy-kind", default="auto", choices=["auto", "actor", "nonparametric", "bc"],
                    help="auto: the kind the registry entry records, else the checkpoint's own (the actor of a "
                         "YOEO checkpoint, the policy of a behaviour-cloning one)")
+    p.add_argument("--unverified-dataset", action="store_true",
+                   help="non-parametric policy: accept another generation of its training dataset (same id and size, "
+                        "other sha256: generated on another machine), with a warning")
     p.add_argument("--out", default=None, help="results JSON path")
     p.set_defaults(func=cmd_evaluate)
 
@@ -385,6 +392,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "baseline is the same id with -bc")
     p.add_argument("--nonparametric", action="store_true",
                    help="also the non-parametric policy (needs its training dataset; the error says how to make it)")
+    p.add_argument("--unverified-dataset", action="store_true",
+                   help="non-parametric policy: accept another generation of its training dataset (same id and size, "
+                        "other sha256: generated on another machine), with a warning")
     p.add_argument("--out", default="runs/quickstart")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--backend", default="gymnasium", choices=["auto", "warp", "gymnasium"])

@@ -319,9 +319,19 @@ def _behaviour(manifest: Any, params: Mapping[str, Any], device: str, progress: 
     return load_behaviour(target), target, True
 
 
+def recorded_run_directory(run_dir: Path) -> str:
+    """How a generation records where its SAC run was: a shipped run as ``yoeo_policies:<path in the package>``
+    (the same on every machine), any other with the home directory as ``~``."""
+    try:
+        inside = Path(run_dir).resolve().relative_to(SHIPPED_BEHAVIOUR_DIR.resolve())
+    except ValueError:
+        return str(run_dir)
+    return f"yoeo_policies:generation/manifests/locomotion/behaviour/{inside.as_posix()}"
+
+
 def _run_info(run_dir: Path, behaviour: BehaviourPolicies, trained: bool) -> dict[str, Any]:
     run = behaviour.meta["run"]
-    return {"directory": str(run_dir), "trained_by_this_generation": trained, "env_steps": run["env_steps"],
+    return {"directory": recorded_run_directory(run_dir), "trained_by_this_generation": trained, "env_steps": run["env_steps"],
             "grad_steps": run["grad_steps"], "wall_s": run["wall_s"], "device": run["device"],
             "backend": run["backend"], "config": run["config"], "exact_resume": run["exact_resume"],
             "behaviour_json_sha256": hashlib.sha256(
@@ -330,5 +340,5 @@ def _run_info(run_dir: Path, behaviour: BehaviourPolicies, trained: bool) -> dic
 
 __all__ = [
     "BehaviourRunMissingError", "SAC_RUNS_ENV", "generate_expert", "generate_medium", "generate_medium_expert",
-    "generate_medium_replay", "generate_random", "sac_run_candidates",
+    "generate_medium_replay", "generate_random", "recorded_run_directory", "sac_run_candidates",
 ]

@@ -146,7 +146,7 @@ def load_policy(
         dataset: the training dataset for the non-parametric policy (default: its recorded source).
         registry_dir: the user registry (default :func:`default_registry_dir`).
         allow_hub: search the Hugging Face Hub when the local places have nothing (default: ``YOEO_ALLOW_HUB``).
-        **kwargs: passed to the non-parametric policy (``num_neighbours``, ``index``).
+        **kwargs: passed to the non-parametric policy (``num_neighbours``, ``index``, ``verify_dataset``).
 
     Raises:
         ValueError: unknown ``kind``, or options for another kind.

@@ -1,0 +1,18 @@
+# session 10: start one train-suite in the background:  bash s10_train.sh PLAN OUT TIME_LIMIT [TASK ...]
+# (medium-expert packs are first assembled from the carried medium and expert packs; TASKs get their MuJoCo Warp
+# kernels compiled in the background for the evaluation that follows)
+PLAN=$1; OUT_DIR=$2; LIMIT=$3; shift 3
+test -d /tmp/site/warp || { echo "wheels missing: machine was replaced"; exit 3; }
+cp docs/gpu-suite/*.json /tmp/code/docs/gpu-suite/ && cd /tmp/code && export PYTHONPATH=/tmp/site:/tmp/code PYTHONUNBUFFERED=1
+for ds in $(python3 -c "import json,sys; print(' '.join(sorted({r['dataset'][len('pack:/tmp/packs/'):] for r in json.load(open(sys.argv[1]))['runs']})))" $PLAN); do
+  case $ds in *-medium-expert) e=${ds%-medium-expert}
+    [ -f /tmp/packs/$ds/pack.json ] || python3 docs/gpu-suite/concat_packs.py /tmp/packs/$ds yoeo-gen/$e/medium-expert-v0 \
+      /tmp/packs/$e-medium /tmp/packs/$e-expert 2>&1 | tail -2 ;;
+  esac
+  [ -f /tmp/packs/$ds/pack.json ] || { echo "pack $ds missing"; exit 3; }
+done
+setsid nohup python3 -m yoeo_policies.cli train-suite $PLAN --out $OUT_DIR --device cuda --time-limit $LIMIT \
+  --no-progress > $OUT_DIR.log 2>&1 < /dev/null &
+mkdir -p /tmp/warm
+for t in "$@"; do setsid nohup python3 docs/gpu-suite/warmup.py $t > /tmp/warm/$t.log 2>&1 < /dev/null & done
+sleep 20; tail -5 $OUT_DIR.log; date +%T
