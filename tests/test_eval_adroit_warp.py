@@ -109,6 +109,24 @@ def test_warp_parity(name: str) -> None:
         assert out["obs"][:short].max() < obs_bound and out["reward"][:short].max() < reward_bound
     # success/terminated/truncated: exact on the strict horizon (truncation at 200 always)
     assert out["flags"] <= (0 if steps == 200 else 2 * len(SEEDS)), out["flags"]
+    if name not in SHORT:  # pen and hammer diverge after contact onset: their returns are compared below
+        gym_returns, warp_returns = out["returns"]
+        scale = np.abs(gym_returns).mean() + 1.0
+        assert abs(gym_returns.mean() - warp_returns.mean()) < 0.05 * scale, out["returns"]
+
+
+DISTRIBUTION_SEEDS = list(range(10, 34))
+
+
+@pytest.mark.parametrize("name", sorted(SHORT))
+def test_warp_return_distribution_matches_gym(name: str) -> None:
+    """Pen and hammer: 24 episodes of the fixed smooth policy have the same mean return on both simulators (within
+    3 standard errors) and a similar spread. Measured with MuJoCo Warp 4.2.0: pen -489 (sd 331) vs -499 (320),
+    hammer -307.0 (94) vs -307.9 (91); three episodes alone differed by 26% of the mean for pen (-328 vs -454)."""
+    task = warp_env(name, len(DISTRIBUTION_SEEDS)).task
+    out = rollout(name, smooth_actions(len(DISTRIBUTION_SEEDS), task.act_dim, 200, 0.7), DISTRIBUTION_SEEDS)
     gym_returns, warp_returns = out["returns"]
-    scale = np.abs(gym_returns).mean() + 1.0
-    assert abs(gym_returns.mean() - warp_returns.mean()) < 0.05 * scale, out["returns"]
+    n = len(DISTRIBUTION_SEEDS)
+    standard_error = np.sqrt(gym_returns.var(ddof=1) / n + warp_returns.var(ddof=1) / n)
+    assert abs(gym_returns.mean() - warp_returns.mean()) < 3 * standard_error, out["returns"]
+    assert 0.67 < warp_returns.std(ddof=1) / gym_returns.std(ddof=1) < 1.5, out["returns"]

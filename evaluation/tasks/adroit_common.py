@@ -70,6 +70,8 @@ _GEOM_COPY_ATTRS = (
     "type", "size", "pos", "quat", "fromto", "friction", "margin", "gap", "solref", "solimp",
     "solmix", "priority", "condim", "group", "meshname", "fitscale", "typeinertia",
 )  # fmt: skip
+"""Geom attributes a ghost copies; one that this MuJoCo's ``MjsGeom`` lacks is skipped (``solmix`` is gone in
+mujoco 4.2), and the model checks below still require the ghost model to match the env model."""
 
 _MUST_MATCH = (
     "body_mass", "body_inertia", "body_ipos", "body_iquat", "body_pos", "body_quat", "site_pos",
@@ -98,7 +100,8 @@ def build_warp_model(xml_file: str, env_model: mujoco.MjModel) -> mujoco.MjModel
         src = spec.geom(pair.geomname1)
         ghost = src.parent.add_geom()
         for attr in _GEOM_COPY_ATTRS:
-            setattr(ghost, attr, copy.copy(getattr(src, attr)))
+            if hasattr(src, attr):
+                setattr(ghost, attr, copy.copy(getattr(src, attr)))
         ghost.name = f"{src.name}__pair_copy{count}"
         ghost.contype = 0
         ghost.conaffinity = 0
@@ -287,7 +290,7 @@ def static_geom_ids(mjm: mujoco.MjModel) -> np.ndarray:
     return np.flatnonzero(static)
 
 def refresh_static_geoms(sim: Sim) -> None:
-    """Recompute ``geom_xpos``/``geom_xmat`` of the static geoms of every world from ``xpos``/``xquat``.
+    """Recompute ``geom_xpos`` and ``geom_xmat``/``geom_xquat`` of the static geoms of every world from ``xpos``/``xquat``.
 
     Uses the body poses of the last ``forward`` (per-world model edits included), in float64,
     as ``mj_kinematics`` does: ``geom_xpos = xpos + R(xquat) geom_pos``,
@@ -304,9 +307,19 @@ def refresh_static_geoms(sim: Sim) -> None:
     geom_quat = sim.model("geom_quat")[:, index].double()
     rot = _quat_to_mat(xquat)
     geom_xpos = xpos + (rot @ geom_pos.expand_as(xpos).unsqueeze(-1)).squeeze(-1)
-    geom_xmat = _quat_to_mat(_mul_quat(xquat, geom_quat.expand_as(xquat)))
+    geom_xquat = _mul_quat(xquat, geom_quat.expand_as(xquat))
     sim.data("geom_xpos")[:, index] = geom_xpos.to(sim.data("geom_xpos").dtype)
-    sim.data("geom_xmat")[:, index] = geom_xmat.to(sim.data("geom_xmat").dtype)
+    # MuJoCo Warp 4.0 keeps geom_xmat, 4.2 geom_xquat instead; MuJoCo C 4.2 keeps both: write what exists
+    written = 0
+    for name, value in (("geom_xmat", lambda: _quat_to_mat(geom_xquat)), ("geom_xquat", lambda: geom_xquat)):
+        try:
+            target = sim.data(name)
+        except AttributeError:
+            continue
+        target[:, index] = value().to(target.dtype)
+        written += 1
+    if not written:
+        raise AttributeError("the simulator's data has neither geom_xmat nor geom_xquat")
 
 def bonus(condition: torch.Tensor, value: float, like: torch.Tensor) -> torch.Tensor:
     """``value`` where ``condition`` else ``0`` (adding 0.0 leaves a float64 sum bit-unchanged)."""
