@@ -6,11 +6,35 @@
 and package versions; ``evaluate_many`` packs several policies into one batch.
 """
 
-from evaluation.api import BACKENDS, evaluate, evaluate_many, resolve_backend, table
-from evaluation.policy import InvalidActionError, PolicyMismatchError
-from evaluation.reference import D4RL_REFERENCES, ReferenceScore
-from evaluation.results import EpisodeRecord, EvaluationResult, format_table
-from evaluation.tasks import UnknownTaskError, get_task, known_tasks
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+# names -> the module that defines them; imported on first use, so that ``import evaluation`` (and the ``yoeo``
+# command line, which reads a few constants from here) does not load MuJoCo, Warp and the task models
+_EXPORTS = {
+    "BACKENDS": "evaluation.api", "evaluate": "evaluation.api", "evaluate_many": "evaluation.api",
+    "resolve_backend": "evaluation.api", "table": "evaluation.api",
+    "InvalidActionError": "evaluation.policy", "PolicyMismatchError": "evaluation.policy",
+    "D4RL_REFERENCES": "evaluation.reference", "ReferenceScore": "evaluation.reference",
+    "EpisodeRecord": "evaluation.results", "EvaluationResult": "evaluation.results",
+    "format_table": "evaluation.results",
+    "UnknownTaskError": "evaluation.tasks", "get_task": "evaluation.tasks", "known_tasks": "evaluation.tasks",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'evaluation' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])
+
 
 __all__ = [
     "BACKENDS", "D4RL_REFERENCES", "EpisodeRecord", "EvaluationResult", "InvalidActionError",

@@ -140,3 +140,18 @@ def test_evaluate_loads_the_policy_where_the_backend_simulates(monkeypatch) -> N
     monkeypatch.setattr(evaluation.api, "warp_devices", lambda device=None: ("cuda:0", torch.device("cuda", 0)))
     assert _policy_device("warp") == "cuda:0"
     assert _policy_device("gymnasium") == "cpu"
+
+
+def test_the_command_line_and_import_evaluation_load_no_simulator() -> None:
+    """Building the parser (every sub-command) and ``import evaluation`` leave MuJoCo and Warp unloaded, so that
+    ``yoeo --help``, training and job submission start without them; the exports still resolve on first use."""
+    import subprocess
+    import sys
+
+    code = ("import sys, evaluation; from yoeo_policies.cli import build_parser; build_parser(); "
+            "from evaluation.service.jobs import POLICY_KINDS; "
+            "print(sorted(m for m in ('mujoco', 'warp', 'mujoco_warp') if m in sys.modules)); "
+            "print(evaluation.known_tasks()[0], 'mujoco' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
+    assert out[0] == "[]"
+    assert out[1] == "Hopper-v5 True"  # the first task, and MuJoCo with it

@@ -2,7 +2,7 @@
 # (medium-expert packs are first assembled from the carried medium and expert packs; TASKs get their MuJoCo Warp
 # kernels compiled in the background for the evaluation that follows)
 PLAN=$1; OUT_DIR=$2; LIMIT=$3; shift 3
-test -d /tmp/site/warp || { echo "wheels missing: machine was replaced"; exit 3; }
+test -d /tmp/site/mujoco || { echo "wheels missing: machine was replaced"; exit 3; }
 cp docs/gpu-suite/*.json /tmp/code/docs/gpu-suite/ && cd /tmp/code && export PYTHONPATH=/tmp/site:/tmp/code PYTHONUNBUFFERED=1
 for ds in $(python3 -c "import json,sys; print(' '.join(sorted({r['dataset'][len('pack:/tmp/packs/'):] for r in json.load(open(sys.argv[1]))['runs']})))" $PLAN); do
   case $ds in *-medium-expert) e=${ds%-medium-expert}

@@ -7,8 +7,6 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Mapping
 
-from evaluation.api import BACKENDS
-from evaluation.tasks import resolve_task_id
 
 POLICY_KINDS = ("auto", "actor", "nonparametric", "bc")
 
@@ -74,6 +72,8 @@ class JobSpec:
         if not isinstance(self.task, str):
             raise JobSpecError(f"task must be a task name, got {type(self.task).__name__}")
         try:
+            from evaluation.tasks import resolve_task_id  # MuJoCo and the task models load only when validating
+
             task = resolve_task_id(self.task)
         except ValueError as exc:
             raise JobSpecError(str(exc)) from None
@@ -81,6 +81,8 @@ class JobSpec:
         _check_int("seed", self.seed, minimum=0)
         if self.max_episode_steps is not None:
             _check_int("max_episode_steps", self.max_episode_steps, minimum=1)
+        from evaluation.api import BACKENDS
+
         if self.backend not in BACKENDS:
             raise JobSpecError(f"unknown backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
         if self.policy_kind not in POLICY_KINDS:
