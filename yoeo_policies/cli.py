@@ -339,6 +339,12 @@ def cmd_train_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_unverified_dataset_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--unverified-dataset", action="store_true",
+                        help="non-parametric policy: accept another generation of its training dataset (same id and "
+                             "size, other sha256: generated on another machine), with a warning")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="yoeo", description="YOEO offline RL: train, evaluate, quickstart")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -380,9 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy-kind", default="auto", choices=["auto", "actor", "nonparametric", "bc"],
                    help="auto: the kind the registry entry records, else the checkpoint's own (the actor of a "
                         "YOEO checkpoint, the policy of a behaviour-cloning one)")
-    p.add_argument("--unverified-dataset", action="store_true",
-                   help="non-parametric policy: accept another generation of its training dataset (same id and size, "
-                        "other sha256: generated on another machine), with a warning")
+    _add_unverified_dataset_flag(p)
     p.add_argument("--out", default=None, help="results JSON path")
     p.set_defaults(func=cmd_evaluate)
 
@@ -392,9 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "baseline is the same id with -bc")
     p.add_argument("--nonparametric", action="store_true",
                    help="also the non-parametric policy (needs its training dataset; the error says how to make it)")
-    p.add_argument("--unverified-dataset", action="store_true",
-                   help="non-parametric policy: accept another generation of its training dataset (same id and size, "
-                        "other sha256: generated on another machine), with a warning")
+    _add_unverified_dataset_flag(p)
     p.add_argument("--out", default="runs/quickstart")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--backend", default="gymnasium", choices=["auto", "warp", "gymnasium"])

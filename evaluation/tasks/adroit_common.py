@@ -290,7 +290,8 @@ def static_geom_ids(mjm: mujoco.MjModel) -> np.ndarray:
     return np.flatnonzero(static)
 
 def refresh_static_geoms(sim: Sim) -> None:
-    """Recompute ``geom_xpos`` and ``geom_xmat``/``geom_xquat`` of the static geoms of every world from ``xpos``/``xquat``.
+    """Recompute ``geom_xpos`` and ``geom_xmat``/``geom_xquat`` of the static geoms of every world from
+    ``xpos``/``xquat``.
 
     Uses the body poses of the last ``forward`` (per-world model edits included), in float64,
     as ``mj_kinematics`` does: ``geom_xpos = xpos + R(xquat) geom_pos``,
@@ -311,12 +312,13 @@ def refresh_static_geoms(sim: Sim) -> None:
     sim.data("geom_xpos")[:, index] = geom_xpos.to(sim.data("geom_xpos").dtype)
     # MuJoCo Warp 4.0 keeps geom_xmat, 4.2 geom_xquat instead; MuJoCo C 4.2 keeps both: write what exists
     written = 0
-    for name, value in (("geom_xmat", lambda: _quat_to_mat(geom_xquat)), ("geom_xquat", lambda: geom_xquat)):
+    for name in ("geom_xmat", "geom_xquat"):
         try:
             target = sim.data(name)
         except AttributeError:
             continue
-        target[:, index] = value().to(target.dtype)
+        value = _quat_to_mat(geom_xquat) if name == "geom_xmat" else geom_xquat
+        target[:, index] = value.to(target.dtype)
         written += 1
     if not written:
         raise AttributeError("the simulator's data has neither geom_xmat nor geom_xquat")

@@ -321,7 +321,8 @@ def _behaviour(manifest: Any, params: Mapping[str, Any], device: str, progress: 
 
 def recorded_run_directory(run_dir: Path) -> str:
     """How a generation records where its SAC run was: a shipped run as ``yoeo_policies:<path in the package>``
-    (the same on every machine), any other with the home directory as ``~``."""
+    (the same on every machine), any other as its path (the manifest writer then writes the home directory as
+    ``~``)."""
     try:
         inside = Path(run_dir).resolve().relative_to(SHIPPED_BEHAVIOUR_DIR.resolve())
     except ValueError:
@@ -331,8 +332,8 @@ def recorded_run_directory(run_dir: Path) -> str:
 
 def _run_info(run_dir: Path, behaviour: BehaviourPolicies, trained: bool) -> dict[str, Any]:
     run = behaviour.meta["run"]
-    return {"directory": recorded_run_directory(run_dir), "trained_by_this_generation": trained, "env_steps": run["env_steps"],
-            "grad_steps": run["grad_steps"], "wall_s": run["wall_s"], "device": run["device"],
+    return {"directory": recorded_run_directory(run_dir), "trained_by_this_generation": trained,
+            "env_steps": run["env_steps"], "grad_steps": run["grad_steps"], "wall_s": run["wall_s"], "device": run["device"],
             "backend": run["backend"], "config": run["config"], "exact_resume": run["exact_resume"],
             "behaviour_json_sha256": hashlib.sha256(
                 (behaviour.directory / "behaviour.json").read_bytes()).hexdigest()}
