@@ -9,17 +9,13 @@ records the parts' sha256 instead. Prints the assembled dataset's sha256.
 """
 import sys
 
-from yoeo_policies.data.episodes import EpisodeDataset
+from yoeo_policies.data.episodes import concatenate
 from yoeo_policies.data.pack import read_pack, write_pack
 
 out, dataset_id, sources = sys.argv[1], sys.argv[2], sys.argv[3:]
 parts = [read_pack(p) for p in sources]
-first = parts[0]
-assembled = EpisodeDataset(
-    [episode for part in parts for episode in part.episodes], env_id=first.env_id, dataset_id=dataset_id,
-    adapter=first.adapter, ref_min_score=first.ref_min_score, ref_max_score=first.ref_max_score,
-    metadata={"concatenated": [p.dataset_id for p in parts],
-              "assembled_from": [{"dataset_id": p.dataset_id, "sha256": p.sha256(), "transitions": p.num_transitions,
-                                  "generation": p.metadata.get("generation", {}).get("generated_at")} for p in parts]})
+assembled = concatenate(parts, dataset_id)
+assembled.metadata["assembled_from"] = [{"dataset_id": p.dataset_id, "sha256": p.sha256(),
+                                         "transitions": p.num_transitions} for p in parts]
 write_pack(assembled, out, part_mib=60, overwrite=True)
 print(dataset_id, assembled.num_transitions, "transitions, sha256", assembled.sha256())

@@ -1,14 +1,16 @@
-# after the suite (no MuJoCo Warp on the device): cut every finished run's float16 slim copy, return the suite
-# without the full checkpoints' tensors (they stay there; evaluation runs on the CPU machine from the copies)
+# after training: cut every finished run's float16 slim copy in the given suites (default /tmp/suite) and return the
+# suites without the full checkpoints' tensors (they stay there; evaluation runs from the copies)
+[ $# -gt 0 ] || set -- /tmp/suite
 cd /tmp/code && export PYTHONPATH=/tmp/site:/tmp/code PYTHONUNBUFFERED=1
-python - <<'PY'
+for s in "$@"; do python3 - $s <<'PY'
+import sys
 from yoeo_policies.suite_eval import read_suite
-for run in read_suite("/tmp/suite", storage_dtype="float16"):
+for run in read_suite(sys.argv[1], storage_dtype="float16"):
     if run.finished:
-        run.cut_copy(); print("cut", run.name, run.status)
+        run.cut_copy(); print("cut", sys.argv[1], run.name, run.status)
     else:
-        print("NOT FINISHED", run.name, run.status)
+        print("NOT FINISHED", sys.argv[1], run.name, run.status)
 PY
-cp /tmp/suite.log /tmp/suite/
-cd /tmp && tar czf /tmp/results.tgz --exclude='resume' --exclude='suite/*/checkpoint/model.safetensors' suite
+cp $s.log $s/; done
+cd /tmp && tar czf /tmp/results.tgz --exclude='resume' --exclude='*/checkpoint/model.safetensors' "${@#/tmp/}"
 ls -la /tmp/results.tgz; split -b 15M /tmp/results.tgz $OUT/results.tgz.; ls -la $OUT
