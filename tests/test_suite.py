@@ -160,3 +160,40 @@ def test_cli_trains_a_suite_from_packs_and_resumes(bandit, tmp_path, capsys):
 
 def test_cli_needs_a_plan_or_datasets(tmp_path):
     assert main(["train-suite", "--out", str(tmp_path / "s")]) == 2
+
+
+def test_finish_by_ends_last_stages_where_they_stand_and_stops_the_rest(bandit, tmp_path):
+    out = tmp_path / "suite"
+    plan = SuitePlan([SuiteRunSpec("in-stage2", "bandit", "yoeo", 0, _overrides(tiny_yoeo(YOEO_STEPS))),
+                      SuiteRunSpec("bc", "bandit", "bc", 0, _overrides(tiny_bc(14)))], chunk_steps=YOEO_STEPS + 3)
+    first, _ = _suite(plan, out, bandit, stop_after_steps=YOEO_STEPS + 3 + 5)  # yoeo: stage 2 at 3; bc at 5
+    assert [r.steps for r in first.runs] == [{"stage1": YOEO_STEPS, "stage2": 3}, {"bc": 5}]
+    ended, _ = _suite(plan, out, bandit, resume=True, finish_by_s=0)
+    assert ended.finished and ended.stop_reason == "complete" and ended.steps_this_call == 0
+    assert [(r.ended_early, r.totals) for r in ended.runs] == [
+        (True, {"stage1": YOEO_STEPS, "stage2": 3}), (True, {"bc": 5})]
+    yoeo = json.loads((out / "in-stage2" / "checkpoint" / "config.json").read_text())["yoeo_config"]
+    bc = json.loads((out / "bc" / "checkpoint" / "config.json").read_text())["bc_config"]
+    assert (yoeo["value"]["steps"], yoeo["action_value"]["steps"], bc["steps"]) == (YOEO_STEPS, 3, 5), \
+        "the checkpoints record the steps that ran"
+    assert json.loads((out / "suite.json").read_text())["runs"][1]["ended_early"] is True
+    assert (out / "in-stage2" / "diagnostics.json").is_file() and (out / "bc" / "checkpoint").is_dir()
+
+
+def test_finish_by_stops_runs_in_an_earlier_stage_with_a_resume_point(bandit, solo, tmp_path):
+    out = tmp_path / "suite"
+    stopped, _ = _suite(_plan(), out, bandit, finish_by_s=0)
+    assert not stopped.finished and stopped.stop_reason == "time_limit" and stopped.steps_this_call == 0
+    assert all(r.status == "time_limit" and not r.ended_early and r.resume_point for r in stopped.runs)
+    resumed, _ = _suite(_plan(), out, bandit, resume=True)
+    assert resumed.finished
+    for name in ("a-yoeo-s0", "a-yoeo-s1", "a-bc-s0"):
+        _assert_same_checkpoint(out / name, solo / name)
+
+
+@pytest.mark.parametrize("kwargs, message", [({"finish_by_s": -1}, "finish_by_s must be >= 0"),
+                                             ({"finish_by_s": 60, "time_limit_s": 60}, "must come before")])
+def test_bad_finish_by_is_refused_before_anything_is_written(bandit, tmp_path, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        _suite(_plan(), tmp_path / "suite", bandit, **kwargs)
+    assert not (tmp_path / "suite").exists()

@@ -28,6 +28,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="suite directory (one run directory per run inside)")
     p.add_argument("--device", default="auto")
     p.add_argument("--time-limit", type=float, default=None, help="stop after SECONDS, writing resume points")
+    p.add_argument("--finish-by", type=float, default=None, metavar="SECONDS",
+                   help="after SECONDS, runs in their last stage end it there and finish; the others stop "
+                        "with resume points (keep --time-limit a margin above it for the diagnostics)")
     p.add_argument("--checkpoint-interval", type=float, default=120.0, help="seconds between resume points")
     p.add_argument("--resume", action="store_true", help="continue the runs' resume points")
     p.add_argument("--overwrite", action="store_true", help="start unfinished runs again")
@@ -72,12 +75,12 @@ def cmd_train_suite(args: argparse.Namespace) -> int:
     plan = build_plan(args)
     result = train_suite(
         plan, args.out, args.device, load_dataset=lambda spec: _load_dataset(spec, False),
-        spaces_for=dataset_spaces, time_limit_s=args.time_limit, resume=args.resume, overwrite=args.overwrite,
-        checkpoint_interval_s=args.checkpoint_interval, progress=not args.no_progress)
+        spaces_for=dataset_spaces, time_limit_s=args.time_limit, finish_by_s=args.finish_by, resume=args.resume,
+        overwrite=args.overwrite, checkpoint_interval_s=args.checkpoint_interval, progress=not args.no_progress)
     print(f"{'run':<40} {'status':<11} steps")
     for run in result.runs:
         steps = ", ".join(f"{stage} {run.steps.get(stage, 0)}/{total}" for stage, total in run.totals.items())
-        print(f"{run.name:<40} {run.status:<11} {steps}")
+        print(f"{run.name:<40} {run.status:<11} {steps}{' (ended early by --finish-by)' if run.ended_early else ''}")
     rate = result.steps_this_call / result.wall_seconds if result.wall_seconds > 0 else 0.0
     print(f"{result.steps_this_call} steps in {result.wall_seconds:.1f} s ({rate:.0f} steps/s over all runs) on "
           f"{result.device}; status in {Path(args.out) / 'suite.json'}")

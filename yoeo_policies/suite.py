@@ -14,6 +14,7 @@ config, but not bit-reproducible from its seed alone.
 
     yoeo train-suite plan.json --out runs/ --time-limit 540          # stops cleanly, writes resume points
     yoeo train-suite plan.json --out runs/ --time-limit 540 --resume # continues every unfinished run
+    yoeo train-suite plan.json --out runs/ --finish-by 480 --time-limit 580  # a wall-clock training budget
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ from .bc import BCConfig, BCRun
 from .config import YOEOConfig, merge_overrides
 from .data.episodes import EpisodeDataset
 from .resume import resume_path
-from .trainer import DEFAULT_CHECKPOINT_INTERVAL_S, STOP_COMPLETE, CallLimits, YOEORun, check_limits, resolve_device
+from .trainer import (DEFAULT_CHECKPOINT_INTERVAL_S, STOP_COMPLETE, STOP_TIME_LIMIT, CallLimits, YOEORun, check_limits,
+                      resolve_device)
 
 PLAN_FORMAT = "yoeo-train-suite"
 PLAN_VERSION = 1
@@ -157,6 +159,7 @@ class SuiteRunStatus:
     seconds: dict[str, float]
     out_dir: str
     resume_point: str | None
+    ended_early: bool = False  # finish_by ended its last stage before the planned steps (totals are what ran)
 
 
 @dataclass
@@ -194,6 +197,7 @@ def train_suite(
     load_dataset: DatasetLoader,
     spaces_for: SpacesFor | None = None,
     time_limit_s: float | None = None,
+    finish_by_s: float | None = None,
     resume: bool = False,
     overwrite: bool = False,
     checkpoint_interval_s: float = DEFAULT_CHECKPOINT_INTERVAL_S,
@@ -211,6 +215,11 @@ def train_suite(
             ``None`` records none.
         time_limit_s: stop after this many wall seconds of this call: every unfinished run writes its resume
             point. Leave a margin for the final diagnostics and checkpoints of runs that may finish.
+        finish_by_s: a training budget: after this many wall seconds of this call, every run in its last stage
+            (YOEO's stage 2, BC) that has done a step of it ends the stage there and finishes (diagnostics and
+            checkpoint; its config and ``train_config.json`` record the steps that ran, ``suite.json`` marks it
+            ``ended_early``); every other unfinished run stops with a resume point, as at the time limit. Leave
+            ``time_limit_s`` a margin above it for the diagnostics.
         resume: continue the runs that have a resume point (the others start; finished ones are reported).
         overwrite: discard unfinished runs' resume points and start them again.
         checkpoint_interval_s: wall seconds between resume points of all runs.
@@ -223,6 +232,11 @@ def train_suite(
     """
     started = time.perf_counter()
     check_limits(out_dir, time_limit_s, checkpoint_interval_s, stop_after_steps)
+    if finish_by_s is not None and not finish_by_s >= 0:
+        raise ValueError(f"finish_by_s must be >= 0 seconds, got {finish_by_s}")
+    if finish_by_s is not None and time_limit_s is not None and finish_by_s >= time_limit_s:
+        raise ValueError(f"finish_by_s ({finish_by_s} s) must come before time_limit_s ({time_limit_s} s): the runs "
+                         "it ends need time for their diagnostics and checkpoints")
     if resume and overwrite:
         raise ValueError("resume and overwrite exclude each other")
     plan.validate()
@@ -244,6 +258,7 @@ def train_suite(
     bar = tqdm(total=total, initial=sum(m.steps_done for m in members), desc="suite", unit="step",
                disable=not progress, dynamic_ncols=True, mininterval=1.0)
     limits = CallLimits(time_limit_s, stop_after_steps, started)
+    finish_at = None if finish_by_s is None else started + finish_by_s
     next_save = time.perf_counter() + checkpoint_interval_s
     reason = STOP_COMPLETE
     steps_this_call = 0
@@ -253,6 +268,14 @@ def train_suite(
             if reached is not None:
                 reason = reached
                 break
+            if finish_at is not None and time.perf_counter() >= finish_at:
+                finish_at = None
+                for member in list(active):
+                    if not member.end_early():
+                        member.save_resume_point()
+                        member.status = STOP_TIME_LIMIT
+                        active.remove(member)
+                        reason = STOP_TIME_LIMIT
             if time.perf_counter() >= next_save:
                 for member in active:
                     member.save_resume_point()
@@ -276,7 +299,8 @@ def train_suite(
             member.close()
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-    result = SuiteResult(out, [m.report() for m in members], reason if active else STOP_COMPLETE,
+    stopped = any(m.status != STOP_COMPLETE for m in members)
+    result = SuiteResult(out, [m.report() for m in members], reason if stopped else STOP_COMPLETE,
                          time.perf_counter() - started, steps_this_call, str(device))
     atomic_write_json(out / STATUS_FILE, result.to_dict())
     return result
@@ -291,6 +315,7 @@ class _Member:
         self.stream: torch.cuda.Stream | None = None
         self.rng: torch.Tensor | None = None
         self.status = "running"
+        self.ended_early = False
         self.finished_state: dict[str, Any] | None = None
 
     @classmethod
@@ -349,6 +374,12 @@ class _Member:
             self.run.advance(steps, deadline)
         return self.run.steps_done - before
 
+    def end_early(self) -> bool:
+        """End the run's last stage where it stands (see :meth:`StagedRun.end_last_stage_now`)."""
+        assert self.run is not None
+        self.ended_early = self.run.end_last_stage_now()
+        return self.ended_early
+
     def save_resume_point(self) -> None:
         assert self.run is not None
         with self._turn():
@@ -379,7 +410,8 @@ class _Member:
             resume_point = str(resume_path(self.out_dir))
         return SuiteRunStatus(spec.name, spec.algorithm, spec.dataset, spec.seed, self.status,
                               {k: int(v) for k, v in steps.items()}, {k: int(v) for k, v in totals.items()},
-                              {k: float(v) for k, v in seconds.items()}, str(self.out_dir), resume_point)
+                              {k: float(v) for k, v in seconds.items()}, str(self.out_dir), resume_point,
+                              self.ended_early)
 
 
 def finished_run_state(run_dir: str | Path) -> dict[str, Any] | None:

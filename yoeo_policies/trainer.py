@@ -469,6 +469,21 @@ class StagedRun:
                 self._start_stage()
         return self.done
 
+    def end_last_stage_now(self) -> bool:
+        """End the last stage at the steps it has done (at least one), which become its configured steps (so the
+        checkpoint records what ran); :meth:`advance` then finishes the stage. Returns whether it did: ``False``
+        while an earlier stage runs, before the last stage's first step, and once the run is done."""
+        runner = self.runner
+        if runner is None or self.stage != self.stages[-1] or runner.steps_done < 1:
+            return False
+        *parents, leaf = self.step_fields[self.stage].split(".")
+        holder = self.config
+        for part in parents:
+            holder = getattr(holder, part)
+        setattr(holder, leaf, runner.steps_done)
+        runner.steps = runner.steps_done
+        return True
+
     def progress_state(self) -> dict[str, Any]:
         """``{"stage", "steps": {stage: done}, "totals": {stage: steps}}``."""
         self.steps_done  # noqa: B018 (syncs steps_by_stage)
