@@ -197,3 +197,22 @@ def test_bad_finish_by_is_refused_before_anything_is_written(bandit, tmp_path, k
     with pytest.raises(ValueError, match=message):
         _suite(_plan(), tmp_path / "suite", bandit, **kwargs)
     assert not (tmp_path / "suite").exists()
+
+
+def test_cli_finish_by_ends_the_suite_and_says_so(bandit, tmp_path, capsys):
+    pack = tmp_path / "bandit-pack"
+    write_pack(bandit, pack)
+    plan = tmp_path / "plan.json"
+    plan.write_text(json.dumps({"chunk_steps": 5, "runs": [
+        {"name": "b0", "dataset": f"pack:{pack}", "algorithm": "bc", "config": _overrides(tiny_bc(14))}]}))
+    out = tmp_path / "suite"
+    assert main(["train-suite", str(plan), "--out", str(out), "--device", "cpu", "--finish-by", "60",
+                 "--time-limit", "60", "--no-progress"]) == 2
+    assert "must come before" in capsys.readouterr().err and not out.exists()
+    first = train_suite(SuitePlan.from_dict(json.loads(plan.read_text())), out, "cpu",
+                        load_dataset=lambda spec: bandit, stop_after_steps=5, progress=False)
+    assert first.runs[0].steps == {"bc": 5}
+    assert main(["train-suite", str(plan), "--out", str(out), "--device", "cpu", "--resume", "--finish-by", "0",
+                 "--no-progress"]) == 0
+    assert "bc 5/5 (ended early by --finish-by)" in capsys.readouterr().out
+    assert json.loads((out / "suite.json").read_text())["finished"]
