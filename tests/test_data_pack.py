@@ -408,7 +408,7 @@ def test_cli_pack_of_a_generated_dataset_checks_its_sha256(tmp_path, capsys, mon
             behaviour_policy=BehaviourPolicy(description="random numbers", source="tests/test_data_pack.py"),
             seed=0, target_transitions=87, params={}, reference=D4RL_REFERENCES["Hopper-v5"].to_dict())
         save_manifest(manifest, manifests / "testing" / "hopper-packtest-v0.json")
-        generate_dataset(GENERATED, manifests=manifests, work_dir=tmp_path / "work", progress=False)
+        generate_dataset(GENERATED, manifests=manifests, work_dir=tmp_path / "work", progress=False, record=True)
         sha = load_manifest(manifests / "testing" / "hopper-packtest-v0.json").generated.sha256
 
         args = ["datasets", "pack", GENERATED, "--out", str(tmp_path / "pack"), "--manifests", str(manifests)]
@@ -416,12 +416,14 @@ def test_cli_pack_of_a_generated_dataset_checks_its_sha256(tmp_path, capsys, mon
         assert f"sha256 {sha}" in capsys.readouterr().out
         assert read_pack(tmp_path / "pack").sha256() == sha
 
-        path = manifests / "testing" / "hopper-packtest-v0.json"
-        record = json.loads(path.read_text())
-        record["generated"]["sha256"] = "0" * 64
-        path.write_text(json.dumps(record))
+        import minari
+
+        storage = minari.load_dataset(GENERATED).storage  # the record stored with the data, as if the data changed
+        extra = dict(storage.metadata["yoeo_metadata"])
+        extra["generation"] = {**extra["generation"], "sha256": "0" * 64}
+        storage.update_metadata({"yoeo_metadata": extra})
         assert main([*args[:3], "--out", str(tmp_path / "pack2"), *args[5:]]) == 2
-        assert "sha256" in capsys.readouterr().err and not (tmp_path / "pack2").exists()
+        assert "0" * 64 in capsys.readouterr().err and not (tmp_path / "pack2").exists()
     finally:
         unregister_recipe("testing.pack")
 
@@ -444,7 +446,7 @@ def test_cli_pack_assembles_a_generated_dataset_from_its_parts(tmp_path, capsys,
             description="two episodes for the pack tests",
             behaviour_policy=BehaviourPolicy(description="random numbers", source="tests/test_data_pack.py"),
             seed=0, target_transitions=87, params={}, reference=D4RL_REFERENCES["Hopper-v5"].to_dict()), path)
-        generate_dataset(GENERATED, manifests=manifests, work_dir=tmp_path / "work", progress=False)
+        generate_dataset(GENERATED, manifests=manifests, work_dir=tmp_path / "work", progress=False, record=True)
         whole = load_generated(GENERATED, manifests=manifests)
         first, second = (EpisodeDataset([ep], env_id="Hopper-v5", dataset_id=f"part{k}")
                          for k, ep in enumerate(whole.episodes))
@@ -472,4 +474,76 @@ def test_cli_pack_assembles_a_generated_dataset_from_its_parts(tmp_path, capsys,
             assemble_generated(GENERATED, [], manifests=manifests)
     finally:
         unregister_recipe("testing.pack")
+
+
+def split_recipe(manifest, *, size, seed, device, progress, work_dir) -> EpisodeDataset:
+    """``testing.split``: episode 0 (``first``), episode 1 (``second``) or both (``whole``) of the flat dataset;
+    ``params["shift"]`` moves the observations, as data generated with other package versions differ a little."""
+    data = flat_dataset(seed)
+    episodes = {"first": data.episodes[:1], "second": data.episodes[1:2], "whole": data.episodes[:2]}
+    shift = float(manifest.params.get("shift", 0.0))
+    chosen = [Episode(ep.observations + np.float32(shift), ep.actions, ep.rewards, ep.terminations, ep.truncations)
+              for ep in episodes[manifest.params["which"]]]
+    return EpisodeDataset(chosen, env_id="Hopper-v5", dataset_id=manifest.dataset_id)
+
+
+def test_assembly_of_other_generations_of_the_listed_parts(tmp_path, monkeypatch, capsys):
+    """Parts regenerated elsewhere (other floats) concatenate to another generation of the whole: accepted when
+    they are, in order, checked generations of the parts its manifest lists, refused in another order or when
+    a part's data differ from the record stored with them."""
+    from evaluation.reference import D4RL_REFERENCES
+    from yoeo_policies.generation import (BehaviourPolicy, ChecksumMismatchError, DatasetManifest,
+                                          assemble_generated, generate_dataset, load_generated, register_recipe,
+                                          save_manifest, unregister_recipe)
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    register_recipe("testing.split", "test_data_pack:split_recipe", replace=True)
+    try:
+        manifests = tmp_path / "manifests"
+        whole = flat_dataset(0)
+        sizes = {"first": len(whole.episodes[0]), "second": len(whole.episodes[1])}
+        sizes["whole"] = sizes["first"] + sizes["second"]
+        ids = {which: f"yoeo-gen/hopper/split{which}-v0" for which in sizes}
+        for which, size in sizes.items():
+            save_manifest(DatasetManifest(
+                dataset_id=ids[which], family="testing", env_id="Hopper-v5", recipe="testing.split",
+                description=f"the {which} of the flat test dataset",
+                behaviour_policy=BehaviourPolicy(description="random numbers", source="tests/test_data_pack.py"),
+                target_transitions=size, params={"which": which},
+                parts=[ids["first"], ids["second"]] if which == "whole" else [],
+                reference=D4RL_REFERENCES["Hopper-v5"].to_dict()), manifests / "testing" / f"hopper-split{which}-v0.json")
+            generate_dataset(ids[which], manifests=manifests, work_dir=tmp_path / "work", progress=False,
+                             record=True)
+        for which in ("first", "second"):  # regenerated "elsewhere": the manifests keep the reference records
+            path = manifests / "testing" / f"hopper-split{which}-v0.json"
+            shifted = json.loads(path.read_text())
+            shifted["params"]["shift"] = 1e-3
+            path.write_text(json.dumps(shifted))
+            generate_dataset(ids[which], manifests=manifests, work_dir=tmp_path / "work", progress=False,
+                             overwrite=True)
+        first, second = (load_generated(ids[which], manifests=manifests) for which in ("first", "second"))
+        assert first.metadata["matches_manifest"] is False
+
+        assembled = assemble_generated(ids["whole"], [first, second], manifests=manifests)
+        assert assembled.metadata["matches_manifest"] is False
+        assert assembled.sha256() != load_generated(ids["whole"], manifests=manifests).sha256()
+        assert [p["sha256"] for p in assembled.metadata["assembled_from"]] == [first.sha256(), second.sha256()]
+        np.testing.assert_allclose(assembled.episodes[1].observations, whole.episodes[1].observations + 1e-3,
+                                   rtol=1e-6)
+
+        with pytest.raises(ChecksumMismatchError, match="lists its parts as .* in this order"):
+            assemble_generated(ids["whole"], [second, first], manifests=manifests)
+        changed = EpisodeDataset([Episode(ep.observations * 2, ep.actions, ep.rewards, ep.terminations,
+                                          ep.truncations) for ep in second.episodes],
+                                 env_id="Hopper-v5", dataset_id=ids["second"], metadata=dict(second.metadata))
+        with pytest.raises(ChecksumMismatchError, match="is not a checked generation"):
+            assemble_generated(ids["whole"], [first, changed], manifests=manifests)
+
+        out = tmp_path / "whole-pack"
+        assert main(["datasets", "pack", ids["whole"], "--from", ids["first"], ids["second"], "--out", str(out),
+                     "--manifests", str(manifests)]) == 0
+        assert "another generation than the manifest's record" in capsys.readouterr().out
+        assert read_pack(out).sha256() == assembled.sha256()
+    finally:
+        unregister_recipe("testing.split")
 

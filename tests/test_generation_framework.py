@@ -211,9 +211,9 @@ def test_recipe_registry(recipe):
 
 
 def test_generate_writes_minari_data_and_the_manifest_record(manifests, tmp_path):
-    result = generate_dataset(DATASET, manifests=manifests, work_dir=tmp_path / "work", progress=False)
+    result = generate_dataset(DATASET, manifests=manifests, work_dir=tmp_path / "work", progress=False, record=True)
     path = manifests / "testing" / "hopper-testing-v0.json"
-    assert result.manifest_written == path
+    assert result.manifest_written == path and result.matches_manifest is None
     rec = load_manifest(path).generated
     assert rec is not None and rec == result.record
     assert (tmp_path / "work" / "ran.txt").read_text() == "3"
@@ -236,13 +236,51 @@ def test_generate_writes_minari_data_and_the_manifest_record(manifests, tmp_path
 
 
 def test_load_generated_checks_the_recorded_checksum(manifests, tmp_path):
-    generate_dataset(DATASET, manifests=manifests, work_dir=tmp_path / "work", progress=False)
+    generate_dataset(DATASET, manifests=manifests, work_dir=tmp_path / "work", progress=False, record=True)
     assert load_generated(DATASET, manifests=manifests).num_transitions == 20
     other = tiny_recipe(make_manifest(), size=20, seed=4, device="cpu", progress=False, work_dir=tmp_path)
-    write_minari_dataset(other, DATASET, overwrite=True)
-    with pytest.raises(ChecksumMismatchError, match="--overwrite"):
+    write_minari_dataset(other, DATASET, overwrite=True)  # no record stored with it: the manifest's is checked
+    with pytest.raises(ChecksumMismatchError, match="the manifest .* records .*--overwrite"):
         load_generated(DATASET, manifests=manifests)
     assert load_generated(DATASET, manifests=manifests, verify=False).sha256() == other.sha256()
+
+
+def test_another_generation_leaves_the_manifest_alone_and_loads(manifests, tmp_path, minari_root):
+    """Data generated again elsewhere (here: another seed) differ from the manifest's reference record: the
+    manifest keeps its record, the data load against the record stored with them and say they are another
+    generation; data changed after generation fail against that stored record."""
+    path = manifests / "testing" / "hopper-testing-v0.json"
+    reference = generate_dataset(DATASET, manifests=manifests, work_dir=tmp_path, progress=False, record=True).record
+    assert load_generated(DATASET, manifests=manifests).metadata["matches_manifest"] is True
+    before = path.read_bytes()
+
+    again = generate_dataset(DATASET, manifests=manifests, work_dir=tmp_path, progress=False, overwrite=True)
+    assert again.manifest_written is None and again.matches_manifest is True and path.read_bytes() == before
+    other = generate_dataset(DATASET, manifests=manifests, work_dir=tmp_path, progress=False, overwrite=True, seed=5)
+    assert other.matches_manifest is False and other.record.sha256 != reference.sha256
+    assert path.read_bytes() == before and load_manifest(path).generated == reference
+    loaded = load_generated(DATASET, manifests=manifests)
+    assert loaded.sha256() == other.record.sha256 and loaded.metadata["matches_manifest"] is False
+    rows = {row["id"]: row for row in dataset_rows(manifests)}
+    assert rows[DATASET]["generated"] == "local, other"
+
+    import minari
+
+    changed = tiny_recipe(make_manifest(), size=20, seed=6, device="cpu", progress=False, work_dir=tmp_path)
+    stored = minari.load_dataset(DATASET).storage.metadata["yoeo_metadata"]
+    write_minari_dataset(changed, DATASET, overwrite=True)
+    minari.load_dataset(DATASET).storage.update_metadata({"yoeo_metadata": stored})
+    with pytest.raises(ChecksumMismatchError, match="the record stored with the data records"):
+        load_generated(DATASET, manifests=manifests)
+
+
+def test_record_is_refused_for_runs_that_cannot_be_recorded(manifests, tmp_path, minari_root):
+    with pytest.raises(ValueError, match="only a full-size run of a manifest file"):
+        generate_dataset(DATASET, size=12, manifests=manifests, work_dir=tmp_path, progress=False, record=True)
+    tiny = find_manifest("yoeo-gen/hopper/testing-tiny-v0", manifests)
+    with pytest.raises(ValueError, match="only a full-size run"):
+        generate_dataset(tiny, work_dir=tmp_path, progress=False, record=True)
+    assert CALLS == [] and not (minari_root / "yoeo-gen").exists()
 
 
 def test_existing_data_is_kept_unless_overwrite(manifests, tmp_path):
@@ -285,7 +323,7 @@ def test_dataset_rows_report_status(manifests, tmp_path, minari_root):
     rows = {row["id"]: row for row in dataset_rows(manifests)}
     assert rows[DATASET]["generated"] == "no" and rows[DATASET]["transitions"] is None
     assert rows["yoeo-gen/hopper/nodata-v0"]["generated"] == "not available"
-    generate_dataset(DATASET, manifests=manifests, work_dir=tmp_path, progress=False)
+    generate_dataset(DATASET, manifests=manifests, work_dir=tmp_path, progress=False, record=True)
     rows = {row["id"]: row for row in dataset_rows(manifests)}
     assert rows[DATASET]["generated"] == "local" and rows[DATASET]["transitions"] == 20
     import shutil
@@ -306,8 +344,17 @@ def test_cli_datasets_list_and_generate(manifests, tmp_path, capsys):
             "--no-progress"]
     assert main(args) == 0
     out = capsys.readouterr().out
+    assert "manifest left unchanged" in out and "--record writes it" in out
+    assert load_manifest(manifests / "testing" / "hopper-testing-v0.json").generated is None
+    assert main([*args, "--overwrite", "--record"]) == 0
+    out = capsys.readouterr().out
     sha = load_manifest(manifests / "testing" / "hopper-testing-v0.json").generated.sha256
     assert f"sha256 {sha}" in out and "manifest updated" in out
+    assert main([*args, "--overwrite", "--seed", "7"]) == 0
+    out = capsys.readouterr().out
+    assert "another generation than the manifest's record" in out and sha in out
+    assert load_manifest(manifests / "testing" / "hopper-testing-v0.json").generated.sha256 == sha
+    assert main([*args, "--overwrite"]) == 0
 
     assert main(args) == 2
     assert "--overwrite" in capsys.readouterr().err
@@ -348,6 +395,17 @@ def test_repository_manifests_are_consistent(monkeypatch):
             assert m.generated.transitions == m.target_transitions or not m.exact_size
     assert find_manifest("yoeo-gen/pen/expert-v0").params["episode_steps"] == 100
     assert find_manifest("yoeo-gen/door/expert-v0").target_transitions == 1_000_000
+    by_id = {m.dataset_id: m for m in manifests}
+    for task in ("hopper", "halfcheetah", "walker2d"):  # the recipe concatenates medium and expert, seed for seed
+        whole = by_id[f"yoeo-gen/{task}/medium-expert-v0"]
+        parts = [by_id[part] for part in whole.parts]
+        assert [p.kind for p in parts] == ["medium", "expert"], whole.parts
+        assert all(p.env_id == whole.env_id and p.seed == whole.seed for p in parts)
+        assert sum(p.target_transitions for p in parts) == whole.target_transitions
+        if whole.generated is not None and all(p.generated is not None for p in parts):
+            assert sum(p.generated.episodes for p in parts) == whole.generated.episodes, task
+    assert [m.dataset_id for m in manifests if m.parts] == [m.dataset_id for m in manifests
+                                                             if m.kind == "medium-expert"]
 
 
 def test_manifest_records_write_the_home_directory_as_tilde(monkeypatch, tmp_path):

@@ -62,6 +62,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
             progress=not args.no_progress,
             work_dir=args.work_dir,
+            record=args.record,
         )
     except FileExistsError as error:  # the top-level handler reports ValueError/FileNotFoundError/KeyError only
         print(f"yoeo datasets generate: error: {error}", file=sys.stderr)
@@ -75,8 +76,17 @@ def cmd_generate(args: argparse.Namespace) -> int:
     print(f"sha256 {record.sha256}")
     if result.manifest_written is not None:
         print(f"manifest updated: {result.manifest_written}")
-    else:
-        print("manifest left unchanged (not a full-size run of a manifest file); the record is stored with the data")
+    recorded = manifest.generated
+    if result.matches_manifest is True:
+        print(f"the same data as the manifest's record ({recorded.generated_at})")  # type: ignore[union-attr]
+    elif result.matches_manifest is False and result.manifest_written is None:
+        print(f"another generation than the manifest's record ({recorded.generated_at}, sha256 "  # type: ignore[union-attr]
+              f"{recorded.sha256}; bit-for-bit only with the same package versions and processor): the "  # type: ignore[union-attr]
+              "pretrained non-parametric policies of this dataset need --unverified-dataset with these data")
+    if result.manifest_written is None:
+        print("manifest left unchanged; the record is stored with the data"
+              + (" (--record writes it into the manifest)" if manifest.path is not None and args.size in
+                 (None, manifest.target_transitions) and not args.tiny else ""))
     return 0
 
 
@@ -141,6 +151,9 @@ def cmd_pack(args: argparse.Namespace) -> int:
         return 2
     print(f"{summary.directory}: {summary.dataset_id}, {summary.episodes} episodes, {summary.transitions} "
           f"transitions, sha256 {summary.sha256}")
+    if dataset.metadata.get("matches_manifest") is False:
+        print("note: another generation than the manifest's record (data generated with other package versions or "
+              "on another processor); policies trained on the recorded data need --unverified-dataset with it")
     width = max(len(part.name) for part in summary.parts)
     for part in summary.parts:
         print(f"  {part.name.ljust(width)}  {part.size:>11,d} bytes  {part.size / MIB:6.2f} MiB")
@@ -183,6 +196,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=None, help="seed (default: the manifest's)")
     p.add_argument("--device", default="cpu", help="torch device for training/inference inside the recipe")
     p.add_argument("--overwrite", action="store_true", help="replace local data with the same id")
+    p.add_argument("--record", action="store_true",
+                   help="write this full-size run's record into the manifest file, replacing the reference record "
+                        "there (maintainers: the data become the reference generation)")
     p.add_argument("--work-dir", default=None,
                    help="directory for intermediate files (default: ~/.cache/yoeo-policies/generation/...)")
     p.add_argument("--manifests", default=None, help="manifest directory (default: $YOEO_DATASETS_DIR or datasets/)")
@@ -196,7 +212,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="pack directory to write")
     p.add_argument("--from", dest="parts", nargs="+", default=None, metavar="SPEC",
                    help="build the generated dataset ID from these datasets (packs, ids), concatenated in order and "
-                        "checked against ID's recorded sha256: medium-expert from its medium and expert")
+                        "checked against ID's recorded sha256, or against the parts its manifest lists for data "
+                        "generated elsewhere: medium-expert from its medium and expert")
     p.add_argument("--part-mib", type=int, default=None,
                    help=f"largest part file in MiB (default {DEFAULT_PART_MIB}, at most --carry-mib)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing pack at --out")

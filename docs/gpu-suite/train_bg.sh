@@ -8,8 +8,8 @@ test -d /tmp/site/mujoco || { echo "wheels missing: machine was replaced"; exit 
 cp docs/gpu-suite/*.json /tmp/code/docs/gpu-suite/ && cd /tmp/code && export PYTHONPATH=/tmp/site:/tmp/code PYTHONUNBUFFERED=1
 for ds in $(python3 -c "import json,sys; print(' '.join(sorted({r['dataset'][len('pack:/tmp/packs/'):] for r in json.load(open(sys.argv[1]))['runs']})))" $PLAN); do
   case $ds in *-medium-expert) e=${ds%-medium-expert}
-    [ -f /tmp/packs/$ds/pack.json ] || python3 docs/gpu-suite/concat_packs.py /tmp/packs/$ds yoeo-gen/$e/medium-expert-v0 \
-      /tmp/packs/$e-medium /tmp/packs/$e-expert 2>&1 | tail -2 ;;
+    [ -f /tmp/packs/$ds/pack.json ] || python3 -m yoeo_policies.cli datasets pack yoeo-gen/$e/medium-expert-v0 \
+      --from pack:/tmp/packs/$e-medium pack:/tmp/packs/$e-expert --out /tmp/packs/$ds --part-mib 60 2>&1 | head -2 ;;
   esac
   [ -f /tmp/packs/$ds/pack.json ] || { echo "pack $ds missing"; exit 3; }
 done

@@ -162,6 +162,8 @@ class DatasetManifest:
         exact_size: the recipe returns exactly the size asked for; False where the recipe decides the size
             (D4RL's medium-replay is the replay buffer up to the medium policy), the size then being a cap.
         params: recipe parameters (episode length, policy file, training settings, ...).
+        parts: ids of the generated datasets this one concatenates, in order (medium-expert: its medium and
+            expert), for :func:`~yoeo_policies.generation.assemble_generated`; empty for the others.
         tiny: the small variant for tests and smoke runs.
         reference: reference returns for the normalised score (``evaluation.reference``), as
             ``{"name", "min_return", "max_return", "source", "episode_steps", "note"}``.
@@ -183,6 +185,7 @@ class DatasetManifest:
     target_transitions: int | None = None
     exact_size: bool = True
     params: dict[str, Any] = field(default_factory=dict)
+    parts: list[str] = field(default_factory=list)
     tiny: TinyVariant | None = None
     reference: dict[str, Any] | None = None
     available: bool = True
@@ -203,6 +206,10 @@ class DatasetManifest:
                 raise ManifestError(f"{self.dataset_id}: an available dataset needs target_transitions >= 1")
         elif not self.unavailable_reason:
             raise ManifestError(f"{self.dataset_id}: an unavailable dataset must say why (unavailable_reason)")
+        bad_parts = [part for part in self.parts if not isinstance(part, str) or _ID_PATTERN.match(part) is None]
+        if not isinstance(self.parts, list) or bad_parts:
+            raise ManifestError(f"{self.dataset_id}: parts must be a list of generated dataset ids "
+                                f"('{DATASET_NAMESPACE}/<task>/<kind>-v<N>'), got {self.parts!r}")
         if self.tiny is not None and self.tiny.transitions < 1:
             raise ManifestError(f"{self.dataset_id}: tiny.transitions must be >= 1")
         if self.format_version != FORMAT_VERSION:

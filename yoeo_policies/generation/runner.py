@@ -65,14 +65,19 @@ class GenerationResult:
         manifest: the manifest, with ``generated`` filled in for a full-size run.
         record: the generation record (also stored in the Minari metadata).
         dataset: the data as written (``load_minari(record.minari_id)`` gives the same episodes).
-        manifest_written: where the updated manifest was written (``None`` for runs of another size, tiny
-            runs and manifests without a file).
+        manifest_written: where the updated manifest was written (only with ``record=True``; ``None`` for runs
+            of another size, tiny runs and manifests without a file).
+        matches_manifest: whether the data are the ones the manifest's record describes (same sha256): ``None``
+            when the manifest records no generation of this id. Generation is reproducible bit for bit only
+            with the same package versions and processor, so ``False`` usually means another machine, not a
+            fault; the non-parametric policies trained on the recorded data then need ``verify_dataset=False``.
     """
 
     manifest: DatasetManifest
     record: GenerationRecord
     dataset: EpisodeDataset
     manifest_written: Path | None
+    matches_manifest: bool | None = None
 
 
 # --------------------------------------------------------------------------------------------------- provenance
@@ -178,14 +183,17 @@ def generate_dataset(
     progress: bool = True,
     work_dir: str | os.PathLike[str] | None = None,
     manifests: str | os.PathLike[str] | None = None,
+    record: bool = False,
 ) -> GenerationResult:
     """Generate a dataset from its manifest and store it as a local Minari dataset.
 
-    The full-size run (``size`` left out or equal to the target) is written under the dataset's own id and
-    its record goes into the manifest file (atomically; when its directory is not writable, a warning and
-    the record stays with the data only). A run of another size is written under
-    :meth:`DatasetManifest.variant_id` and leaves the manifest file alone; a tiny manifest
-    (``...-tiny-vN``) has no file. Every run's record is also stored in the Minari metadata.
+    The full-size run (``size`` left out or equal to the target) is written under the dataset's own id, a run
+    of another size under :meth:`DatasetManifest.variant_id`. Every run's record is stored with the data (in
+    the Minari metadata), and loads are checked against it (:func:`load_generated`). The manifest file, the
+    reference generation that the project's pretrained policies were trained on, is left alone unless
+    ``record=True`` (a full-size run of a manifest file; written atomically, and when its directory is not
+    writable, a warning and the record stays with the data only); the result says whether the new data equal
+    the manifest's record.
 
     Args:
         dataset: a dataset id (looked up with :func:`find_manifest`) or a manifest.
@@ -197,8 +205,12 @@ def generate_dataset(
         work_dir: directory for the recipe's intermediate files (default
             ``$YOEO_GENERATION_WORK_DIR/<family>/<name>`` or ``~/.cache/yoeo-policies/generation/...``).
         manifests: manifest directory for the id lookup (default :func:`manifests_dir`).
+        record: write the full-size run's record into the manifest file, replacing the one there (what a
+            maintainer does to make these data the reference generation).
 
     Raises:
+        ValueError: ``record=True`` for a run that cannot be recorded (another size, a tiny manifest, a
+            manifest without a file); checked before any work.
         UnknownDatasetError: no manifest has this id.
         RecipeNotAvailableError: the manifest is marked unavailable or its recipe cannot be imported.
         FileExistsError: the Minari id exists locally and ``overwrite`` is False (checked before any work).
@@ -213,6 +225,11 @@ def generate_dataset(
     seed = int(manifest.seed if seed is None else seed)
     full_size = size == manifest.target_transitions
     minari_id = manifest.variant_id(size)
+    if record and not (full_size and manifest.path is not None):
+        raise ValueError(
+            f"{minari_id}: only a full-size run of a manifest file can be recorded in the manifest (record=True, "
+            "--record); this run's record is stored with the data"
+        )
     if _is_local(minari_id) and not overwrite:
         raise FileExistsError(
             f"Minari dataset {minari_id!r} already exists at {local_minari_path(minari_id)}; pass overwrite=True "
@@ -270,27 +287,37 @@ def generate_dataset(
             )
         record_fields["write_time_s"] = round(time.perf_counter() - start, 3)
         record_fields["generated_at"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-        record = GenerationRecord(**record_fields)
+        run_record = GenerationRecord(**record_fields)
         manifest_json = {k: v for k, v in manifest.to_dict().items() if k != "generated"}
         _update_minari_metadata(minari_id, {
-            _META_GENERATION: record.to_dict(), _META_MANIFEST: manifest_json,
+            _META_GENERATION: run_record.to_dict(), _META_MANIFEST: manifest_json,
         })
     except BaseException:
         delete_minari_dataset(minari_id)
         raise
 
+    matches = _matches_manifest(manifest, minari_id, run_record.sha256)
     written: Path | None = None
     updated = manifest
-    if full_size and manifest.path is not None:
-        updated = dataclasses.replace(manifest, generated=record)
-        if os.access(manifest.path.parent, os.W_OK):
+    if record:
+        updated = dataclasses.replace(manifest, generated=run_record)
+        if os.access(manifest.path.parent, os.W_OK):  # type: ignore[union-attr]
             written = save_manifest(updated, manifest.path)
         else:
-            warnings.warn(f"{manifest.path.parent} is not writable: the generation record of {minari_id} is stored "
+            warnings.warn(f"{manifest.path.parent} is not writable: the generation record of {minari_id} is stored "  # type: ignore[union-attr]
                           f"with the data only (set {DATASETS_DIR_ENV} to a writable copy of the manifests)",
                           stacklevel=2)
-    out.metadata = {_META_GENERATION: record.to_dict(), _META_MANIFEST: manifest_json}
-    return GenerationResult(manifest=updated, record=record, dataset=out, manifest_written=written)
+    out.metadata = {_META_GENERATION: run_record.to_dict(), _META_MANIFEST: manifest_json}
+    return GenerationResult(manifest=updated, record=run_record, dataset=out, manifest_written=written,
+                            matches_manifest=matches)
+
+
+def _matches_manifest(manifest: DatasetManifest, minari_id: str, sha256: str) -> bool | None:
+    """Whether ``sha256`` is the one the manifest records for ``minari_id`` (``None``: it records none)."""
+    recorded = manifest.generated
+    if recorded is None or recorded.minari_id != minari_id:
+        return None
+    return recorded.sha256 == sha256
 
 
 def _check_contract(manifest: DatasetManifest, data: EpisodeDataset, size: int) -> None:
@@ -361,14 +388,18 @@ def load_generated(
     verify: bool = True,
     manifests: str | os.PathLike[str] | None = None,
 ) -> EpisodeDataset:
-    """Load a generated dataset and check its content against the recorded sha256.
+    """Load a generated dataset and check its content against the sha256 recorded when it was generated.
 
-    ``dataset_id`` is a manifest id (full size, checked against the manifest's record when it has one),
-    a ``-tiny`` id, or a size variant id (both checked against the record stored with the data).
+    The check is against the record stored with the data (every run stores one), or, for data without one,
+    the manifest's record. Data of another generation than the manifest's (another machine or package
+    versions) load; ``metadata["matches_manifest"]`` says whether they are the manifest's reference data
+    (``None``: the manifest records no generation of this id).
+
+    ``dataset_id`` is a manifest id, a ``-tiny`` id or a size variant id.
 
     Raises:
         DatasetUnavailableError: the data are not stored locally (the message says how to generate them).
-        ChecksumMismatchError: the content differs from the record.
+        ChecksumMismatchError: the content differs from the record, or there is no record to check against.
     """
     if not _is_local(dataset_id):
         raise DatasetUnavailableError(
@@ -376,28 +407,29 @@ def load_generated(
             f"({local_minari_path(dataset_id).parent}); make it with `yoeo datasets generate {dataset_id}`"
         )
     data = load_minari(dataset_id)
-    if not verify:
-        return data
-    expected: str | None = None
-    source = "the record stored with the data"
     try:
         manifest = find_manifest(dataset_id, manifests)
     except (ValueError, FileNotFoundError):
         manifest = None
-    if manifest is not None and manifest.generated is not None and manifest.generated.minari_id == dataset_id:
+    if not verify:
+        return data
+    regenerate = (f"regenerate with `yoeo datasets generate {dataset_id} --overwrite`, or load with "
+                  "verify=False")
+    stored = _stored_record(dataset_id)
+    if stored is not None and stored.get("sha256"):
+        expected, source = str(stored["sha256"]), "the record stored with the data"
+    elif manifest is not None and manifest.generated is not None and manifest.generated.minari_id == dataset_id:
         expected, source = manifest.generated.sha256, f"the manifest {manifest.path}"
     else:
-        stored = _stored_record(dataset_id)
-        expected = None if stored is None else stored.get("sha256")
-    if expected is None:
-        raise ChecksumMismatchError(f"{dataset_id}: no checksum recorded (neither in a manifest nor with the data)")
+        raise ChecksumMismatchError(f"{dataset_id}: no checksum recorded (neither with the data nor in a manifest); "
+                                    f"{regenerate}")
     actual = data.sha256()
     if actual != expected:
         raise ChecksumMismatchError(
-            f"{dataset_id}: local data have sha256 {actual}, {source} records {expected}. The data were changed, "
-            "or generated elsewhere with other package versions; regenerate with "
-            f"`yoeo datasets generate {dataset_id} --overwrite`, or load with verify=False"
+            f"{dataset_id}: local data have sha256 {actual}, {source} records {expected}: the data were changed "
+            f"after generation; {regenerate}"
         )
+    data.metadata["matches_manifest"] = None if manifest is None else _matches_manifest(manifest, dataset_id, actual)
     return data
 
 
@@ -407,9 +439,11 @@ def load_generated(
 def dataset_rows(manifests: str | os.PathLike[str] | None = None) -> list[dict[str, Any]]:
     """One row per manifest: id, env, recipe, status, episodes, transitions, data score.
 
-    ``generated`` is ``"local"`` when the data are under this Minari root, ``"recorded"`` when the manifest
-    has a record but the data are not here, ``"no"`` before generation and ``"not available"`` for recipes
-    that cannot run here (``note`` says why).
+    ``generated`` is ``"local"`` when the data under this Minari root are the manifest's recorded ones (or
+    it records none), ``"local, other"`` when they are another generation (other package versions or
+    machine), ``"recorded"`` when the manifest has a record but the data are not here, ``"no"`` before
+    generation and ``"not available"`` for recipes that cannot run here (``note`` says why). The numbers are
+    those of the local data when there are any.
     """
     rows = []
     for manifest in iter_manifests(manifests):
@@ -418,9 +452,12 @@ def dataset_rows(manifests: str | os.PathLike[str] | None = None) -> list[dict[s
             status = "not available"
         elif _is_local(manifest.dataset_id):
             status = "local"
-            if record is None:
-                stored = _stored_record(manifest.dataset_id)
-                record = None if stored is None else GenerationRecord.from_dict(stored)
+            stored = _stored_record(manifest.dataset_id)
+            if stored is not None:
+                local = GenerationRecord.from_dict(stored)
+                if record is not None and record.minari_id == local.minari_id and record.sha256 != local.sha256:
+                    status = "local, other"
+                record = local
         else:
             status = "recorded" if record is not None else "no"
         rows.append({
@@ -443,23 +480,26 @@ def assemble_generated(
     *,
     manifests: str | os.PathLike[str] | None = None,
 ) -> EpisodeDataset:
-    """A generated dataset rebuilt from datasets whose episodes it consists of, in order, checked against the
-    sha256 its manifest records: ``medium-expert`` from its ``medium`` and ``expert`` (the recipe concatenates
-    them), so that a machine that has those two need not be sent the 2M-transition dataset as well.
+    """A generated dataset rebuilt from datasets whose episodes it consists of, in order: ``medium-expert``
+    from its ``medium`` and ``expert`` (the recipe concatenates them), so that a machine that has those two need
+    not be sent the 2M-transition dataset as well.
+
+    The concatenation is accepted when it has the sha256 the manifest records, or when the parts are, in
+    order, generations of the datasets the manifest lists as its ``parts``, each with the sha256 recorded with
+    it (loaded by :func:`load_generated` or from a pack of it): another generation of the dataset, for data
+    regenerated on another machine. ``metadata["matches_manifest"]`` says which.
 
     Raises:
         ManifestError / UnknownDatasetError: no manifest for ``dataset_id``.
-        ChecksumMismatchError: the manifest records no generation, or the concatenation is not the dataset
-            (wrong parts, wrong order, other data); nothing is returned.
+        ChecksumMismatchError: the concatenation is neither the recorded dataset nor an assembly of its listed
+            parts (wrong parts, wrong order, other data); nothing is returned.
         ValueError: no parts, or parts of another env or observation adapter.
     """
     if not parts:
         raise ValueError(f"{dataset_id}: give the datasets it is made of, in order")
     manifest = find_manifest(dataset_id, manifests)
-    record = manifest.generated
-    if record is None or record.minari_id != dataset_id:
-        raise ChecksumMismatchError(f"{dataset_id}: its manifest {manifest.path} records no generation of this id, "
-                                    "so an assembly could not be checked")
+    record = manifest.generated if manifest.generated is not None and manifest.generated.minari_id == dataset_id \
+        else None
     for part in parts:
         if part.env_id != manifest.env_id:
             raise ValueError(f"{dataset_id} is {manifest.env_id} data; part {part.dataset_id!r} is {part.env_id}")
@@ -467,17 +507,43 @@ def assemble_generated(
             raise ValueError(f"{dataset_id}: parts {parts[0].dataset_id!r} and {part.dataset_id!r} have different "
                              "observation adapters")
     episodes = [episode for part in parts for episode in part.episodes]
+    part_records = [{"dataset_id": part.dataset_id, "sha256": part.sha256(), "transitions": part.num_transitions,
+                     "generated_at": (part.metadata.get(_META_GENERATION) or {}).get("generated_at")}
+                    for part in parts]
     assembled = EpisodeDataset(
         episodes, env_id=manifest.env_id, dataset_id=dataset_id, adapter=parts[0].adapter,
         ref_min_score=parts[0].ref_min_score, ref_max_score=parts[0].ref_max_score,
-        metadata={"manifest": manifest.to_dict(), "generation": record.to_dict(),
-                  "assembled_from": [{"dataset_id": part.dataset_id, "sha256": part.sha256(),
-                                      "transitions": part.num_transitions} for part in parts]})
+        metadata={_META_MANIFEST: manifest.to_dict(), "assembled_from": part_records})
     actual = assembled.sha256()
-    if actual != record.sha256:
-        names = " + ".join(repr(part.dataset_id) for part in parts)
-        raise ChecksumMismatchError(
-            f"{dataset_id}: {names} concatenated in this order have sha256 {actual} ({assembled.num_transitions} "
-            f"transitions), but the manifest records {record.sha256} ({record.transitions} transitions); "
-            "these are not the parts it is made of")
-    return assembled
+    if record is not None and actual == record.sha256:
+        assembled.metadata.update({_META_GENERATION: record.to_dict(), "matches_manifest": True})
+        return assembled
+    problem = _unlisted_parts(manifest, parts, part_records)
+    if problem is None:
+        assembled.metadata["matches_manifest"] = None if record is None else False
+        return assembled
+    names = " + ".join(repr(part.dataset_id) for part in parts)
+    recorded = "its manifest records no generation of this id" if record is None else \
+        f"the manifest records {record.sha256} ({record.transitions} transitions)"
+    raise ChecksumMismatchError(
+        f"{dataset_id}: {names} concatenated in this order have sha256 {actual} ({assembled.num_transitions} "
+        f"transitions), but {recorded}, and {problem}; these are not the parts it is made of")
+
+
+def _unlisted_parts(manifest: DatasetManifest, parts: "list[EpisodeDataset] | tuple[EpisodeDataset, ...]",
+                    part_records: list[dict[str, Any]]) -> str | None:
+    """Why ``parts`` are not an assembly of another generation of the manifest's listed parts (``None``: they are)."""
+    if not manifest.parts:
+        return "the manifest lists no parts to assemble it from"
+    ids = [part.dataset_id for part in parts]
+    if ids != manifest.parts:
+        return f"the manifest lists its parts as {manifest.parts}, in this order"
+    for part, summary in zip(parts, part_records):
+        stored = (part.metadata.get(_META_GENERATION) or {}).get("sha256")
+        if stored != summary["sha256"]:
+            return (f"{part.dataset_id!r} is not a checked generation (sha256 {summary['sha256']}, its generation "
+                    f"record says {stored})")
+    total = sum(summary["transitions"] for summary in part_records)
+    if manifest.exact_size and total != manifest.target_transitions:
+        return f"the parts have {total} transitions in all, the manifest's target is {manifest.target_transitions}"
+    return None
