@@ -9,7 +9,7 @@ cp docs/gpu-suite/*.json /tmp/code/docs/gpu-suite/ && cd /tmp/code && export PYT
 for ds in $(python3 -c "import json,sys; print(' '.join(sorted({r['dataset'][len('pack:/tmp/packs/'):] for r in json.load(open(sys.argv[1]))['runs']})))" $PLAN); do
   case $ds in *-medium-expert) e=${ds%-medium-expert}
     [ -f /tmp/packs/$ds/pack.json ] || python3 -m yoeo_policies.cli datasets pack yoeo-gen/$e/medium-expert-v0 \
-      --from pack:/tmp/packs/$e-medium pack:/tmp/packs/$e-expert --out /tmp/packs/$ds --part-mib 60 2>&1 | head -2 ;;
+      --from pack:/tmp/packs/$e-medium pack:/tmp/packs/$e-expert --out /tmp/packs/$ds --part-mib 60 2>&1 | tail -2 ;;
   esac
   [ -f /tmp/packs/$ds/pack.json ] || { echo "pack $ds missing"; exit 3; }
 done
