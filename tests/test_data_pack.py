@@ -487,31 +487,82 @@ def split_recipe(manifest, *, size, seed, device, progress, work_dir) -> Episode
     return EpisodeDataset(chosen, env_id="Hopper-v5", dataset_id=manifest.dataset_id)
 
 
+def save_split_manifests(manifests: Path) -> dict[str, str]:
+    """Manifests of ``first``, ``second`` and ``whole`` (which lists the other two as its parts); returns the ids."""
+    from evaluation.reference import D4RL_REFERENCES
+    from yoeo_policies.generation import BehaviourPolicy, DatasetManifest, save_manifest
+
+    whole = flat_dataset(0)
+    sizes = {"first": len(whole.episodes[0]), "second": len(whole.episodes[1])}
+    sizes["whole"] = sizes["first"] + sizes["second"]
+    ids = {which: f"yoeo-gen/hopper/split{which}-v0" for which in sizes}
+    for which, size in sizes.items():
+        save_manifest(DatasetManifest(
+            dataset_id=ids[which], family="testing", env_id="Hopper-v5", recipe="testing.split",
+            description=f"the {which} of the flat test dataset",
+            behaviour_policy=BehaviourPolicy(description="random numbers", source="tests/test_data_pack.py"),
+            target_transitions=size, params={"which": which},
+            parts=[ids["first"], ids["second"]] if which == "whole" else [],
+            reference=D4RL_REFERENCES["Hopper-v5"].to_dict()), manifests / "testing" / f"hopper-split{which}-v0.json")
+    return ids
+
+
+def test_generate_assembles_a_dataset_from_its_local_parts(tmp_path, monkeypatch, capsys):
+    """With its listed parts stored locally (same seed), a dataset is their concatenation rather than a second
+    run of the recipe: the same sha256 as the recipe gives, in a fraction of the time; otherwise the recipe runs."""
+    import shutil
+
+    from yoeo_policies.generation import generate_dataset, register_recipe, unregister_recipe
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    register_recipe("testing.split", "test_data_pack:split_recipe", replace=True)
+    try:
+        manifests = tmp_path / "manifests"
+        ids = save_split_manifests(manifests)
+        kwargs = dict(manifests=manifests, work_dir=tmp_path / "work", progress=False)
+        with pytest.raises(ValueError, match="splitfirst-v0 is not stored locally"):
+            generate_dataset(ids["whole"], from_parts=True, **kwargs)
+        for which in ("first", "second"):
+            generate_dataset(ids[which], **kwargs)
+
+        assembled = generate_dataset(ids["whole"], **kwargs).record
+        assert [p["dataset_id"] for p in assembled.recipe_stats["assembled_from"]] == [ids["first"], ids["second"]]
+        recipe = generate_dataset(ids["whole"], from_parts=False, overwrite=True, **kwargs).record
+        assert "assembled_from" not in recipe.recipe_stats and recipe.sha256 == assembled.sha256
+
+        other_seed = generate_dataset(ids["whole"], seed=1, overwrite=True, **kwargs).record
+        assert "assembled_from" not in other_seed.recipe_stats and other_seed.sha256 != assembled.sha256
+        with pytest.raises(ValueError, match="made with seed 0, this run uses seed 1"):
+            generate_dataset(ids["whole"], seed=1, overwrite=True, from_parts=True, **kwargs)
+
+        assert main(["datasets", "generate", ids["whole"], "--overwrite", "--manifests", str(manifests),
+                     "--work-dir", str(tmp_path / "work"), "--no-progress"]) == 0
+        out = capsys.readouterr().out
+        assert f"assembled from the local {ids['first']} + {ids['second']}" in out and assembled.sha256 in out
+        assert main(["datasets", "generate", ids["whole"], "--overwrite", "--run-recipe", "--manifests",
+                     str(manifests), "--work-dir", str(tmp_path / "work"), "--no-progress"]) == 0
+        assert "assembled from" not in capsys.readouterr().out
+
+        shutil.rmtree(tmp_path / "minari" / ids["second"])
+        assert "assembled_from" not in generate_dataset(ids["whole"], overwrite=True, **kwargs).record.recipe_stats
+    finally:
+        unregister_recipe("testing.split")
+
+
 def test_assembly_of_other_generations_of_the_listed_parts(tmp_path, monkeypatch, capsys):
     """Parts regenerated elsewhere (other floats) concatenate to another generation of the whole: accepted when
     they are, in order, checked generations of the parts its manifest lists, refused in another order or when
     a part's data differ from the record stored with them."""
-    from evaluation.reference import D4RL_REFERENCES
-    from yoeo_policies.generation import (BehaviourPolicy, ChecksumMismatchError, DatasetManifest,
-                                          assemble_generated, generate_dataset, load_generated, register_recipe,
-                                          save_manifest, unregister_recipe)
+    from yoeo_policies.generation import (ChecksumMismatchError, assemble_generated, generate_dataset,
+                                          load_generated, register_recipe, unregister_recipe)
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     register_recipe("testing.split", "test_data_pack:split_recipe", replace=True)
     try:
         manifests = tmp_path / "manifests"
         whole = flat_dataset(0)
-        sizes = {"first": len(whole.episodes[0]), "second": len(whole.episodes[1])}
-        sizes["whole"] = sizes["first"] + sizes["second"]
-        ids = {which: f"yoeo-gen/hopper/split{which}-v0" for which in sizes}
-        for which, size in sizes.items():
-            save_manifest(DatasetManifest(
-                dataset_id=ids[which], family="testing", env_id="Hopper-v5", recipe="testing.split",
-                description=f"the {which} of the flat test dataset",
-                behaviour_policy=BehaviourPolicy(description="random numbers", source="tests/test_data_pack.py"),
-                target_transitions=size, params={"which": which},
-                parts=[ids["first"], ids["second"]] if which == "whole" else [],
-                reference=D4RL_REFERENCES["Hopper-v5"].to_dict()), manifests / "testing" / f"hopper-split{which}-v0.json")
+        ids = save_split_manifests(manifests)
+        for which in ("whole", "first", "second"):  # the recipe, not an assembly: the parts are not there yet
             generate_dataset(ids[which], manifests=manifests, work_dir=tmp_path / "work", progress=False,
                              record=True)
         for which in ("first", "second"):  # regenerated "elsewhere": the manifests keep the reference records

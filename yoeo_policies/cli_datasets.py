@@ -63,6 +63,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             work_dir=args.work_dir,
             record=args.record,
+            from_parts=False if args.run_recipe else None,
         )
     except FileExistsError as error:  # the top-level handler reports ValueError/FileNotFoundError/KeyError only
         print(f"yoeo datasets generate: error: {error}", file=sys.stderr)
@@ -74,6 +75,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
         f"{record.generation_time_s:.1f} s on {record.machine.get('cpu')} ({record.machine.get('cpu_count')} cores)"
     )
     print(f"sha256 {record.sha256}")
+    if "assembled_from" in record.recipe_stats:
+        print(f"assembled from the local {' + '.join(manifest.parts)} (--run-recipe runs the recipe instead)")
     if result.manifest_written is not None:
         print(f"manifest updated: {result.manifest_written}")
     recorded = manifest.generated
@@ -82,7 +85,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     elif result.matches_manifest is False and result.manifest_written is None:
         print(f"another generation than the manifest's record ({recorded.generated_at}, sha256 "  # type: ignore[union-attr]
               f"{recorded.sha256}; bit-for-bit only with the same package versions and processor): the "  # type: ignore[union-attr]
-              "pretrained non-parametric policies of this dataset need --unverified-dataset with these data")
+              "non-parametric policies trained on the recorded data need --unverified-dataset with these")
     if result.manifest_written is None:
         print("manifest left unchanged; the record is stored with the data"
               + (" (--record writes it into the manifest)" if manifest.path is not None and args.size in
@@ -199,6 +202,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--record", action="store_true",
                    help="write this full-size run's record into the manifest file, replacing the reference record "
                         "there (maintainers: the data become the reference generation)")
+    p.add_argument("--run-recipe", action="store_true",
+                   help="run the recipe even where the dataset could be assembled from its local parts "
+                        "(medium-expert from the local medium and expert)")
     p.add_argument("--work-dir", default=None,
                    help="directory for intermediate files (default: ~/.cache/yoeo-policies/generation/...)")
     p.add_argument("--manifests", default=None, help="manifest directory (default: $YOEO_DATASETS_DIR or datasets/)")

@@ -184,6 +184,7 @@ def generate_dataset(
     work_dir: str | os.PathLike[str] | None = None,
     manifests: str | os.PathLike[str] | None = None,
     record: bool = False,
+    from_parts: bool | None = None,
 ) -> GenerationResult:
     """Generate a dataset from its manifest and store it as a local Minari dataset.
 
@@ -207,10 +208,16 @@ def generate_dataset(
         manifests: manifest directory for the id lookup (default :func:`manifests_dir`).
         record: write the full-size run's record into the manifest file, replacing the one there (what a
             maintainer does to make these data the reference generation).
+        from_parts: for a dataset whose manifest lists ``parts`` (medium-expert), concatenate the local
+            generations of those parts, checked as :func:`assemble_generated` does, instead of running the
+            recipe (which generates them again): ``None`` (default) does so when every part is stored locally,
+            was made with the same seed and the run is the full-size one; ``True`` requires it; ``False`` runs the
+            recipe.
 
     Raises:
         ValueError: ``record=True`` for a run that cannot be recorded (another size, a tiny manifest, a
-            manifest without a file); checked before any work.
+            manifest without a file), or ``from_parts=True`` where the parts cannot be used (the message says
+            why); checked before any work.
         UnknownDatasetError: no manifest has this id.
         RecipeNotAvailableError: the manifest is marked unavailable or its recipe cannot be imported.
         FileExistsError: the Minari id exists locally and ``overwrite`` is False (checked before any work).
@@ -235,12 +242,22 @@ def generate_dataset(
             f"Minari dataset {minari_id!r} already exists at {local_minari_path(minari_id)}; pass overwrite=True "
             "(--overwrite) to replace it"
         )
-    recipe = get_recipe(manifest.recipe)
-    work = Path(work_dir) if work_dir is not None else _default_work_dir(manifest)
-    work.mkdir(parents=True, exist_ok=True)
+    local_parts = _local_parts(manifest, full_size, seed, manifests)
+    if from_parts is True and isinstance(local_parts, str):
+        raise ValueError(f"{minari_id} cannot be assembled from its parts (from_parts=True): {local_parts}")
+    assemble = from_parts is not False and not isinstance(local_parts, str)
 
     start = time.perf_counter()
-    data = recipe(manifest, size=size, seed=seed, device=device, progress=progress, work_dir=work)
+    if assemble:
+        data = _assemble(manifest, [load_generated(part, manifests=manifests) for part in manifest.parts])
+        data.metadata = {"assembled_from": data.metadata["assembled_from"],
+                         "note": f"the local generations of {', '.join(manifest.parts)} concatenated (what recipe "
+                                 f"{manifest.recipe} makes), instead of running it"}
+    else:
+        recipe = get_recipe(manifest.recipe)
+        work = Path(work_dir) if work_dir is not None else _default_work_dir(manifest)
+        work.mkdir(parents=True, exist_ok=True)
+        data = recipe(manifest, size=size, seed=seed, device=device, progress=progress, work_dir=work)
     generation_s = time.perf_counter() - start
     _check_contract(manifest, data, size)
 
@@ -497,7 +514,11 @@ def assemble_generated(
     """
     if not parts:
         raise ValueError(f"{dataset_id}: give the datasets it is made of, in order")
-    manifest = find_manifest(dataset_id, manifests)
+    return _assemble(find_manifest(dataset_id, manifests), parts)
+
+
+def _assemble(manifest: DatasetManifest, parts: "list[EpisodeDataset] | tuple[EpisodeDataset, ...]") -> EpisodeDataset:
+    dataset_id = manifest.dataset_id
     record = manifest.generated if manifest.generated is not None and manifest.generated.minari_id == dataset_id \
         else None
     for part in parts:
@@ -547,3 +568,20 @@ def _unlisted_parts(manifest: DatasetManifest, parts: "list[EpisodeDataset] | tu
     if manifest.exact_size and total != manifest.target_transitions:
         return f"the parts have {total} transitions in all, the manifest's target is {manifest.target_transitions}"
     return None
+
+
+def _local_parts(manifest: DatasetManifest, full_size: bool, seed: int,
+                 manifests: str | os.PathLike[str] | None) -> list[str] | str:
+    """The parts :func:`generate_dataset` can concatenate instead of running the recipe, or why it cannot."""
+    if not manifest.parts:
+        return f"its manifest lists no parts (recipe {manifest.recipe})"
+    if not full_size or manifest.path is None:
+        return "only the full-size dataset of a manifest file is made of its parts"
+    for part in manifest.parts:
+        if not _is_local(part):
+            return f"part {part} is not stored locally (`yoeo datasets generate {part}` makes it)"
+        stored = _stored_record(part)
+        if stored is None or stored.get("seed") != seed:
+            made = "with no generation record" if stored is None else f"with seed {stored.get('seed')}"
+            return f"the local {part} was made {made}, this run uses seed {seed}"
+    return list(manifest.parts)
