@@ -190,8 +190,8 @@ def generate_dataset(
 
     The full-size run (``size`` left out or equal to the target) is written under the dataset's own id, a run
     of another size under :meth:`DatasetManifest.variant_id`. Every run's record is stored with the data (in
-    the Minari metadata), and loads are checked against it (:func:`load_generated`). The manifest file, the
-    reference generation that the project's pretrained policies were trained on, is left alone unless
+    the Minari metadata), and loads are checked against it (:func:`load_generated`). The manifest file's record, the
+    reference generation, is left alone unless
     ``record=True`` (a full-size run of a manifest file; written atomically, and when its directory is not
     writable, a warning and the record stays with the data only); the result says whether the new data equal
     the manifest's record.
