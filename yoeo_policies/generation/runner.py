@@ -432,8 +432,8 @@ def load_generated(
         return data
     regenerate = (f"regenerate with `yoeo datasets generate {dataset_id} --overwrite`, or load with "
                   "verify=False")
-    stored = _stored_record(dataset_id)
-    if stored is not None and stored.get("sha256"):
+    stored = data.metadata.get(_META_GENERATION)
+    if isinstance(stored, dict) and stored.get("sha256"):
         expected, source = str(stored["sha256"]), "the record stored with the data"
     elif manifest is not None and manifest.generated is not None and manifest.generated.minari_id == dataset_id:
         expected, source = manifest.generated.sha256, f"the manifest {manifest.path}"
