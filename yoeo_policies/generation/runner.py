@@ -242,10 +242,10 @@ def generate_dataset(
             f"Minari dataset {minari_id!r} already exists at {local_minari_path(minari_id)}; pass overwrite=True "
             "(--overwrite) to replace it"
         )
-    local_parts = _local_parts(manifest, full_size, seed, manifests)
-    if from_parts is True and isinstance(local_parts, str):
-        raise ValueError(f"{minari_id} cannot be assembled from its parts (from_parts=True): {local_parts}")
-    assemble = from_parts is not False and not isinstance(local_parts, str)
+    no_parts = _why_not_from_parts(manifest, full_size, seed)
+    if from_parts is True and no_parts is not None:
+        raise ValueError(f"{minari_id} cannot be assembled from its parts (from_parts=True): {no_parts}")
+    assemble = from_parts is not False and no_parts is None
 
     start = time.perf_counter()
     if assemble:
@@ -570,9 +570,9 @@ def _unlisted_parts(manifest: DatasetManifest, parts: "list[EpisodeDataset] | tu
     return None
 
 
-def _local_parts(manifest: DatasetManifest, full_size: bool, seed: int,
-                 manifests: str | os.PathLike[str] | None) -> list[str] | str:
-    """The parts :func:`generate_dataset` can concatenate instead of running the recipe, or why it cannot."""
+def _why_not_from_parts(manifest: DatasetManifest, full_size: bool, seed: int) -> str | None:
+    """Why :func:`generate_dataset` cannot concatenate the manifest's local parts instead of running the recipe
+    (``None``: it can)."""
     if not manifest.parts:
         return f"its manifest lists no parts (recipe {manifest.recipe})"
     if not full_size or manifest.path is None:
@@ -584,4 +584,4 @@ def _local_parts(manifest: DatasetManifest, full_size: bool, seed: int,
         if stored is None or stored.get("seed") != seed:
             made = "with no generation record" if stored is None else f"with seed {stored.get('seed')}"
             return f"the local {part} was made {made}, this run uses seed {seed}"
-    return list(manifest.parts)
+    return None
