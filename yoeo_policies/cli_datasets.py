@@ -88,8 +88,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
               "non-parametric policies trained on the recorded data need --unverified-dataset with these")
     if result.manifest_written is None:
         print("manifest left unchanged; the record is stored with the data"
-              + (" (--record writes it into the manifest)" if manifest.path is not None and args.size in
-                 (None, manifest.target_transitions) and not args.tiny else ""))
+              + (" (--record writes it into the manifest)"
+                 if manifest.path is not None and record.minari_id == manifest.dataset_id else ""))
     return 0
 
 

@@ -329,12 +329,16 @@ def generate_dataset(
                             matches_manifest=matches)
 
 
+def _recorded(manifest: DatasetManifest | None, minari_id: str) -> GenerationRecord | None:
+    """The manifest's generation record of ``minari_id`` (``None``: no manifest, or it records another id or none)."""
+    recorded = None if manifest is None else manifest.generated
+    return recorded if recorded is not None and recorded.minari_id == minari_id else None
+
+
 def _matches_manifest(manifest: DatasetManifest, minari_id: str, sha256: str) -> bool | None:
     """Whether ``sha256`` is the one the manifest records for ``minari_id`` (``None``: it records none)."""
-    recorded = manifest.generated
-    if recorded is None or recorded.minari_id != minari_id:
-        return None
-    return recorded.sha256 == sha256
+    recorded = _recorded(manifest, minari_id)
+    return None if recorded is None else recorded.sha256 == sha256
 
 
 def _check_contract(manifest: DatasetManifest, data: EpisodeDataset, size: int) -> None:
@@ -435,8 +439,8 @@ def load_generated(
     stored = data.metadata.get(_META_GENERATION)
     if isinstance(stored, dict) and stored.get("sha256"):
         expected, source = str(stored["sha256"]), "the record stored with the data"
-    elif manifest is not None and manifest.generated is not None and manifest.generated.minari_id == dataset_id:
-        expected, source = manifest.generated.sha256, f"the manifest {manifest.path}"
+    elif (recorded := _recorded(manifest, dataset_id)) is not None:
+        expected, source = recorded.sha256, f"the manifest {manifest.path}"  # type: ignore[union-attr]
     else:
         raise ChecksumMismatchError(f"{dataset_id}: no checksum recorded (neither with the data nor in a manifest); "
                                     f"{regenerate}")
@@ -519,8 +523,7 @@ def assemble_generated(
 
 def _assemble(manifest: DatasetManifest, parts: "list[EpisodeDataset] | tuple[EpisodeDataset, ...]") -> EpisodeDataset:
     dataset_id = manifest.dataset_id
-    record = manifest.generated if manifest.generated is not None and manifest.generated.minari_id == dataset_id \
-        else None
+    record = _recorded(manifest, dataset_id)
     for part in parts:
         if part.env_id != manifest.env_id:
             raise ValueError(f"{dataset_id} is {manifest.env_id} data; part {part.dataset_id!r} is {part.env_id}")
