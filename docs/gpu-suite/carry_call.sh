@@ -7,7 +7,7 @@ for d in .carry/tw*/; do
   touch /tmp/site/.installed-$n && echo "installed $n"
 done
 if [ ! -d /tmp/code/yoeo_policies ] || [ -n "$REFRESH" ]; then
-  echo "carried tree (MiB, without .carry): $(du -sm --exclude=.carry . | cut -f1); registry carried: $(test -d yoeo_policies/pretrained && echo yes || echo no)"
+  echo "carried tree (MiB, without .carry): $(du -sm --exclude=.carry . | cut -f1); registry files carried: $(find yoeo_policies/pretrained -type f 2>/dev/null | wc -l)"
   rm -rf /tmp/code && mkdir -p /tmp/code && cp -r yoeo_policies evaluation datasets bench docs pyproject.toml /tmp/code/
   (cd /tmp/code && PYTHONPATH=/tmp/site:/tmp/code python3 -c "import mujoco, gymnasium, torch; print('code in /tmp/code:', mujoco.__version__, gymnasium.__version__, torch.__version__)")
 fi

@@ -1,9 +1,10 @@
-# here, after cut_copies.sh: unpack the returned suites into runs/s11/ and score every run's float16 copy for 100
-# episodes on the gymnasium backend, with the packs made here standing in for the device's /tmp/packs
-#   bash docs/gpu-suite/score_here.sh FILES_AT_DIR      (then yoeo suite-publish per suite)
+# here, after cut_copies.sh: unpack the returned suites into DEST (default runs/gpu) and score every run's float16
+# copy for 100 episodes on the gymnasium backend, with the packs made here standing in for the device's /tmp/packs
+#   bash docs/gpu-suite/score_here.sh FILES_AT_DIR [DEST]      (then yoeo suite-publish per suite)
 set -e
-mkdir -p runs/s11 && cat "${1:?the dir the results.tgz parts came back to}"/results.tgz.* | tar xz -C runs/s11
-for s in runs/s11/suite_*/; do
+DEST=${2:-runs/gpu}
+mkdir -p $DEST && cat "${1:?the dir the results.tgz parts came back to}"/results.tgz.* | tar xz -C $DEST
+for s in $DEST/suite_*/; do
   maps=$(python3 - $s <<'PY'
 import json, sys
 plan = json.load(open(sys.argv[1] + "suite_plan.json"))
