@@ -342,6 +342,54 @@ def nonparametric_dataset_lines(dataset_id: str | None, record: Mapping[str, Any
     return [*lines, ""]
 
 
+#: config fields that say how a run was executed (capture, logging, precision of matmuls), not what was trained
+_EXECUTION_FIELDS = frozenset({"capture", "compile_losses", "diagnostics_states", "log_interval", "seed", "tf32",
+                               "weight_grad_splits"})
+
+
+def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(value, Mapping):
+        out: dict[str, Any] = {}
+        for key, item in value.items():
+            out.update(_flatten(item, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: list(value) if isinstance(value, tuple) else value}
+
+
+def config_differences(checkpoint_config: Mapping[str, Any]) -> list[tuple[str, Any]] | None:
+    """``(field, value)`` for every hyperparameter of a checkpoint's training config that differs from the
+    defaults (for YOEO the paper's for its dataset, ``YOEOConfig.for_dataset``; BCConfig's for BC), execution
+    settings such as ``capture`` or ``seed`` aside, in field order. ``None`` when the checkpoint records no
+    training config."""
+    import dataclasses
+
+    if checkpoint_config.get("algorithm") == "bc":
+        from ..bc import BCConfig
+        recorded, default = checkpoint_config.get("bc_config"), BCConfig()
+    else:
+        from ..config import YOEOConfig
+        dataset_id = (checkpoint_config.get("dataset") or {}).get("id") or ""
+        recorded, default = checkpoint_config.get("yoeo_config"), YOEOConfig.for_dataset(str(dataset_id))
+    if not isinstance(recorded, Mapping):
+        return None
+    defaults = _flatten(dataclasses.asdict(default))
+    return [(name, value) for name, value in _flatten(recorded).items()
+            if name.split(".")[-1] not in _EXECUTION_FIELDS and name in defaults and defaults[name] != value]
+
+
+def configuration_line(checkpoint_config: Mapping[str, Any]) -> str | None:
+    """The model card's Provenance line naming the hyperparameters that differ from the defaults."""
+    differences = config_differences(checkpoint_config)
+    if differences is None:
+        return None
+    defaults = ("BC's defaults" if checkpoint_config.get("algorithm") == "bc"
+                else "the paper's defaults for its dataset")
+    if not differences:
+        return f"- configuration: {defaults}"
+    return (f"- configuration, where it differs from {defaults}: "
+            + ", ".join(f"`{name}` {json.dumps(value)}" for name, value in differences))
+
+
 def render_model_card(
     policy_id: str,
     checkpoint_config: Mapping[str, Any],
@@ -433,6 +481,9 @@ def render_model_card(
                      f"`{dataset.get('sha256')}`")
     if training:
         lines.append("- training: " + ", ".join(f"{k} {v}" for k, v in sorted(training.items())))
+    configuration = configuration_line(checkpoint_config)
+    if configuration:
+        lines.append(configuration)
     if derived_from:
         lines.append(f"- same checkpoint as `{derived_from}`, with evaluation results attached")
     lines.append("- files and their sha256: `manifest.json`")
