@@ -176,6 +176,9 @@ def test_finish_by_ends_last_stages_where_they_stand_and_stops_the_rest(bandit, 
     bc = json.loads((out / "bc" / "checkpoint" / "config.json").read_text())["bc_config"]
     assert (yoeo["value"]["steps"], yoeo["action_value"]["steps"], bc["steps"]) == (YOEO_STEPS, 3, 5), \
         "the checkpoints record the steps that ran"
+    recorded = [json.loads((out / name / "train_config.json").read_text()) for name in ("in-stage2", "bc")]
+    assert (recorded[0]["yoeo"]["action_value"]["steps"], recorded[1]["bc"]["steps"]) == (3, 5), \
+        "and so do the runs' train_config.json"
     assert json.loads((out / "suite.json").read_text())["runs"][1]["ended_early"] is True
     assert (out / "in-stage2" / "diagnostics.json").is_file() and (out / "bc" / "checkpoint").is_dir()
 

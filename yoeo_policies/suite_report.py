@@ -282,14 +282,17 @@ def _steps_cell(steps: Mapping[str, Any]) -> str:
 
 
 def _trained_config(run: Any) -> Mapping[str, Any]:
-    """The configuration the run finished with: its ``train_config.json`` (a run resumed with fewer steps records
-    the steps it trained), else the plan's."""
-    try:
-        recorded = json.loads((Path(run.run_dir) / "train_config.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        recorded = {}
-    block = recorded.get(run.algorithm) if isinstance(recorded, dict) else None
-    return block if isinstance(block, dict) else run.config
+    """The configuration the run finished with: its checkpoint's, else its ``train_config.json`` (both record the
+    steps that ran for a run resumed with fewer steps or ended by ``--finish-by``), else the plan's."""
+    for name, key in (("checkpoint/config.json", f"{run.algorithm}_config"), ("train_config.json", run.algorithm)):
+        try:
+            recorded = json.loads((Path(run.run_dir) / name).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        block = recorded.get(key) if isinstance(recorded, dict) else None
+        if isinstance(block, dict):
+            return block
+    return run.config
 
 
 def _run_steps(run_config: Mapping[str, Any], algorithm: str) -> Any:

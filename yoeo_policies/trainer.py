@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import json
 import math
 import random
 import time
@@ -482,7 +483,17 @@ class StagedRun:
             holder = getattr(holder, part)
         setattr(holder, leaf, runner.steps_done)
         runner.steps = runner.steps_done
+        self._record_config()
         return True
+
+    def _record_config(self) -> None:
+        """Rewrite ``train_config.json``'s configuration block (keyed by the algorithm) with the current config."""
+        path = self.out_path / "train_config.json" if self.out_path is not None else None
+        if path is None or not path.is_file():
+            return
+        recorded = json.loads(path.read_text(encoding="utf-8"))
+        recorded[self.algorithm] = self.config.to_dict()
+        atomic_write_json(path, recorded)
 
     def progress_state(self) -> dict[str, Any]:
         """``{"stage", "steps": {stage: done}, "totals": {stage: steps}}``."""
