@@ -145,21 +145,41 @@ def test_report_aggregates_seeds_next_to_the_paper(suite, tmp_path, capsys):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def _set_stage2_steps(path, key, steps):
+    recorded = json.loads(path.read_text())
+    recorded[key]["action_value"]["steps"] = steps
+    path.write_text(json.dumps(recorded))
+
+
 def test_report_gives_the_steps_each_run_trained(suite, tmp_path):
-    """A run finished early by ``yoeo train --resume`` with fewer steps records them in train_config.json; the
-    report shows those, not the plan's."""
+    """A run finished early (``yoeo train --resume`` with fewer steps, ``--finish-by``) records the steps that ran
+    in its checkpoint's config and its train_config.json; the report shows those, not the plan's, and the
+    checkpoint's where the two disagree."""
     import shutil
 
     out, _ = suite
     copy = tmp_path / "suite"
     shutil.copytree(out, copy)
     for run in RUNS[:2]:
-        path = copy / run / "train_config.json"
-        recorded = json.loads(path.read_text())
-        recorded["yoeo"]["action_value"]["steps"] = 6
-        path.write_text(json.dumps(recorded))
+        _set_stage2_steps(copy / run / "train_config.json", "yoeo", 5)
+    assert build_report(copy).rows[0].steps == {"yoeo": [[8, 8]], "bc": [8]}, "the checkpoint's config counts"
+    for run in RUNS[:2]:
+        _set_stage2_steps(copy / run / "checkpoint" / "config.json", "yoeo_config", 6)
     assert build_report(copy).rows[0].steps == {"yoeo": [[8, 6]], "bc": [8]}
     assert build_report(out).rows[0].steps == {"yoeo": [[8, 8]], "bc": [8]}
+
+
+def test_report_aggregates_several_suites(suite, tmp_path, capsys):
+    import shutil
+
+    out, _ = suite
+    other = tmp_path / "other-suite"
+    shutil.copytree(out, other)
+    one, both = build_report(out).rows[0], build_report([out, other]).rows[0]
+    assert both.actor.n == 2 * one.actor.n and both.bc.n == 2 * one.bc.n
+    assert both.actor.mean == pytest.approx(one.actor.mean)
+    assert main(["suite-report", str(out), str(other)]) == 0
+    assert "(n=4)" in capsys.readouterr().out
 
 
 def test_names_map_to_d4rl_and_registry_ids():

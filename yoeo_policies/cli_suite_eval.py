@@ -40,7 +40,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         "suite-report", help="aggregate a suite's evaluations per dataset next to the paper's Table 1",
         description="Per dataset: the data's own D4RL-normalised score, BC, YOEO pi_phi and YOEO pi~ (mean ± std "
                     "over seeds, n seeds) and the paper's Table 1 numbers; a Markdown table and a bar chart.")
-    p.add_argument("out", help="the train-suite directory (evaluated by yoeo suite-evaluate)")
+    p.add_argument("out", nargs="+", help="the train-suite directory (evaluated by yoeo suite-evaluate); several "
+                                          "are aggregated together")
     p.add_argument("--out-md", default=None, help="write the Markdown table here")
     p.add_argument("--out-png", default=None, help="write the bar chart (PNG) here")
     p.add_argument("--out-json", default=None, help="write the aggregate as JSON here")

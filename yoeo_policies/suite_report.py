@@ -301,8 +301,12 @@ def _run_steps(run_config: Mapping[str, Any], algorithm: str) -> Any:
     return [(run_config.get("value") or {}).get("steps"), (run_config.get("action_value") or {}).get("steps")]
 
 
-def build_report(out_dir: str | os.PathLike[str], storage_dtype: str = "float32") -> SuiteReport:
+def build_report(out_dir: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+                 storage_dtype: str = "float32") -> SuiteReport:
     """Read every run's ``eval/*.json`` and ``eval/dataset.json`` and aggregate them per dataset.
+
+    ``out_dir`` may name several suites (say, one per task, trained side by side): their runs are aggregated
+    together, so the seeds of a dataset may come from different suites.
 
     ``storage_dtype="float16"`` reads the evaluations of the runs' float16 slim copies (``eval-float16/``, written
     by ``yoeo suite-evaluate --storage-dtype float16``): the scores of what ``suite-publish --slim
@@ -311,8 +315,11 @@ def build_report(out_dir: str | os.PathLike[str], storage_dtype: str = "float32"
     Raises:
         SuiteEvalError: not a suite directory, or an unknown storage dtype.
     """
-    out = Path(out_dir)
-    runs = read_suite(out, storage_dtype)
+    dirs = [Path(out_dir)] if isinstance(out_dir, (str, os.PathLike)) else [Path(d) for d in out_dir]
+    if not dirs:
+        raise SuiteEvalError("no suite directory given")
+    out = dirs[0]
+    runs = [run for suite in dirs for run in read_suite(suite, storage_dtype)]
     results_dir = runs[0].eval_dir.name if runs else "eval"
     grouped: dict[str, dict[str, list[tuple[str, float]]]] = {}
     info: dict[str, dict[str, Any]] = {}
