@@ -216,7 +216,7 @@ def evaluate_many(
     refs_common = [D4RL_REFERENCES[task.env_id]] if task.env_id in D4RL_REFERENCES and d4rl_reason is None else []
     refs_common += list(references)
     refs_per_policy = [refs_common + dataset_references(p) for _, p in named]
-    horizon_refs = [r for refs in refs_per_policy for r in refs if r.episode_steps]
+    horizon_refs = _distinct_horizon_references(refs_per_policy)
     steps = int(max_episode_steps or task.max_episode_steps)
 
     if backend == "warp":
@@ -297,3 +297,15 @@ def _save(results: Sequence[EvaluationResult], path: str | os.PathLike[str]) -> 
 def table(results: Sequence[EvaluationResult] | EvaluationResult) -> str:
     """The terminal table for one result or a packed run's results."""
     return format_table([results] if isinstance(results, EvaluationResult) else list(results))
+
+
+def _distinct_horizon_references(refs_per_policy: Sequence[Sequence[ReferenceScore]]) -> list[ReferenceScore]:
+    """The references measured over a prefix of each episode (``episode_steps``), once each by name: every packed
+    policy carries the task's references, but the backends sum each prefix return once per name."""
+    distinct: dict[str, ReferenceScore] = {}
+    for ref in (r for refs in refs_per_policy for r in refs if r.episode_steps):
+        seen = distinct.setdefault(ref.name, ref)
+        if seen.episode_steps != ref.episode_steps:
+            raise ValueError(f"two references named {ref.name!r} score different episode prefixes "
+                             f"({seen.episode_steps} and {ref.episode_steps} steps)")
+    return list(distinct.values())

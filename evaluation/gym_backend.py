@@ -183,9 +183,9 @@ class _Accumulators:
     """Per-sub-env running sums of the episode in progress."""
 
     def __init__(self, n_env: int, horizons: Sequence[ReferenceScore]) -> None:
-        self.horizons = list(horizons)
+        self.horizon_steps = {ref.name: int(ref.episode_steps) for ref in horizons}  # one prefix sum per name
         self.returns = np.zeros(n_env)
-        self.horizon_returns = {ref.name: np.zeros(n_env) for ref in self.horizons}
+        self.horizon_returns = {name: np.zeros(n_env) for name in self.horizon_steps}
         self.length = np.zeros(n_env, dtype=np.int64)
         self.success_steps = np.zeros(n_env, dtype=np.int64)
         self.nonfinite = np.zeros(n_env, dtype=bool)
@@ -196,8 +196,8 @@ class _Accumulators:
         reward = np.where(active & ~nonfinite & np.isfinite(reward), reward, 0.0)
         self.returns += reward
         self.length += active
-        for ref in self.horizons:
-            self.horizon_returns[ref.name] += np.where(self.length <= ref.episode_steps, reward, 0.0)
+        for name, steps in self.horizon_steps.items():
+            self.horizon_returns[name] += np.where(self.length <= steps, reward, 0.0)
         self.success_steps += active & success
         self.nonfinite |= nonfinite
         self.overflow |= active & overflow

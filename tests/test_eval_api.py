@@ -104,6 +104,20 @@ def test_horizon_reference_scores_the_first_steps_only(fuse_ops: bool) -> None:
         assert long_rec.to_dict([short])["scores"]["h25"] == pytest.approx(short_rec.episode_return)
 
 
+@pytest.mark.parametrize("backend", ["warp", "gymnasium"])
+def test_horizon_returns_of_packed_policies_count_each_step_once(backend: str) -> None:
+    """Every policy of a packed evaluation carries the reference; the prefix return is still summed once."""
+    policies = {name: LinearPolicy(17, 6, seed) for seed, name in enumerate("abc")}
+    short = ReferenceScore("h25", 0.0, 100.0, "test", episode_steps=25)
+    options = {"backend": backend, "episodes": 2, "progress": False}
+    options.update(FAST if backend == "warp" else {"vectorization": "sync", "num_envs": 2})
+    packed = evaluate_many(policies, "halfcheetah", max_episode_steps=40, references=[short], **options)
+    for result in packed:
+        prefix = evaluate(policies[result.policy], "halfcheetah", max_episode_steps=25, **options)
+        assert [r.horizon_returns["h25"] for r in result.records] == pytest.approx(
+            [r.episode_return for r in prefix.records], abs=1e-9)
+
+
 def test_bad_input_is_refused_before_simulation(monkeypatch: pytest.MonkeyPatch) -> None:
     def no_simulation(*args, **kwargs):
         raise AssertionError("simulation started")
