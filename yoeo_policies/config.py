@@ -169,6 +169,16 @@ class YOEOConfig:
         return config
 
 
+def flatten_config(data: Any, prefix: str = "") -> dict[str, Any]:
+    """A nested config mapping as ``{"section.field": value}`` (leaves as they are)."""
+    if isinstance(data, Mapping):
+        out: dict[str, Any] = {}
+        for key, value in data.items():
+            out.update(flatten_config(value, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: data}
+
+
 def merge_overrides(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     """``base`` with ``overrides`` applied; nested mappings are merged key by key (the rest is replaced)."""
     merged = dict(base)

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from ._io import atomic_write_json, replace_directory
+from .config import flatten_config
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -211,20 +212,11 @@ def read_resume_tensors(out_dir: str | Path, state: Mapping[str, Any]) -> dict[s
 # ---- the run's identity ---------------------------------------------------------------------------------------
 
 
-def _flat(data: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(data, Mapping):
-        out: dict[str, Any] = {}
-        for key, value in data.items():
-            out.update(_flat(value, f"{prefix}{key}."))
-        return out
-    return {prefix[:-1]: data}
-
-
 def config_differences(saved: Mapping[str, Any], requested: Mapping[str, Any]) -> list[tuple[str, Any, Any]]:
     """``(dotted field, saved value, requested value)`` of every field that differs (JSON-normalised, so tuples
     and lists compare equal); missing fields compare as ``None``."""
-    a = _flat(json.loads(json.dumps(dict(saved))))
-    b = _flat(json.loads(json.dumps(dict(requested))))
+    a = flatten_config(json.loads(json.dumps(dict(saved))))
+    b = flatten_config(json.loads(json.dumps(dict(requested))))
     return [(key, a.get(key), b.get(key)) for key in sorted(set(a) | set(b), key=lambda k: (k.count("."), k))
             if a.get(key) != b.get(key)]
 

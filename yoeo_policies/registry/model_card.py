@@ -18,6 +18,7 @@ import re
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 from ..checkpoint import MODULE_ROLES, CheckpointContents, checkpoint_contents
+from ..config import flatten_config
 from .errors import InvalidEvalResultsError
 
 if TYPE_CHECKING:
@@ -347,15 +348,6 @@ _EXECUTION_FIELDS = frozenset({"capture", "compile_losses", "diagnostics_states"
                                "weight_grad_splits"})
 
 
-def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(value, Mapping):
-        out: dict[str, Any] = {}
-        for key, item in value.items():
-            out.update(_flatten(item, f"{prefix}{key}."))
-        return out
-    return {prefix[:-1]: list(value) if isinstance(value, tuple) else value}
-
-
 def config_differences(checkpoint_config: Mapping[str, Any]) -> list[tuple[str, Any]] | None:
     """``(field, value)`` for every hyperparameter of a checkpoint's training config that differs from the
     defaults (for YOEO the paper's for its dataset, ``YOEOConfig.for_dataset``; BCConfig's for BC), execution
@@ -372,8 +364,8 @@ def config_differences(checkpoint_config: Mapping[str, Any]) -> list[tuple[str, 
         recorded, default = checkpoint_config.get("yoeo_config"), YOEOConfig.for_dataset(str(dataset_id))
     if not isinstance(recorded, Mapping):
         return None
-    defaults = _flatten(dataclasses.asdict(default))
-    return [(name, value) for name, value in _flatten(recorded).items()
+    defaults = flatten_config(json.loads(json.dumps(dataclasses.asdict(default))))
+    return [(name, value) for name, value in flatten_config(json.loads(json.dumps(recorded))).items()
             if name.split(".")[-1] not in _EXECUTION_FIELDS and name in defaults and defaults[name] != value]
 
 
