@@ -488,8 +488,7 @@ class StagedRun:
 
     def _record_config(self) -> None:
         """Rewrite ``train_config.json``'s configuration block (keyed by the algorithm) with the current config."""
-        path = self.out_path / "train_config.json" if self.out_path is not None else None
-        if path is None or not path.is_file():
+        if self.out_path is None or not (path := self.out_path / "train_config.json").is_file():
             return
         recorded = json.loads(path.read_text(encoding="utf-8"))
         recorded[self.algorithm] = self.config.to_dict()

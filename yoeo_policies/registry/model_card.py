@@ -18,7 +18,7 @@ import re
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 from ..checkpoint import MODULE_ROLES, CheckpointContents, checkpoint_contents
-from ..config import flatten_config
+from ..config import YOEOConfig, flatten_config
 from .errors import InvalidEvalResultsError
 
 if TYPE_CHECKING:
@@ -359,7 +359,6 @@ def config_differences(checkpoint_config: Mapping[str, Any]) -> list[tuple[str, 
         from ..bc import BCConfig
         recorded, default = checkpoint_config.get("bc_config"), BCConfig()
     else:
-        from ..config import YOEOConfig
         dataset_id = (checkpoint_config.get("dataset") or {}).get("id") or ""
         recorded, default = checkpoint_config.get("yoeo_config"), YOEOConfig.for_dataset(str(dataset_id))
     if not isinstance(recorded, Mapping):
