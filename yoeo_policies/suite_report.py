@@ -284,9 +284,10 @@ def _steps_cell(steps: Mapping[str, Any]) -> str:
 def _trained_config(run: Any) -> Mapping[str, Any]:
     """The configuration the run finished with: its checkpoint's, else its ``train_config.json`` (both record the
     steps that ran for a run resumed with fewer steps or ended by ``--finish-by``), else the plan's."""
-    for name, key in (("checkpoint/config.json", f"{run.algorithm}_config"), ("train_config.json", run.algorithm)):
+    for path, key in ((run.trained_checkpoint_dir / "config.json", f"{run.algorithm}_config"),
+                      (Path(run.run_dir) / "train_config.json", run.algorithm)):
         try:
-            recorded = json.loads((Path(run.run_dir) / name).read_text(encoding="utf-8"))
+            recorded = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, ValueError):
             continue
         block = recorded.get(key) if isinstance(recorded, dict) else None
