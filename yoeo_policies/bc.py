@@ -39,6 +39,7 @@ from .checkpoint import (
     CheckpointError,
     CheckpointMetadata,
     DatasetRecord,
+    check_storage_dtype,
     load_module_state,
     metadata_from_config,
     optimizer_payload,
@@ -46,14 +47,15 @@ from .checkpoint import (
     read_model_tensors,
     read_tensors,
     restore_optimizers,
+    stored_tensors,
     write_checkpoint,
 )
-from .config import ActorConfig, _from_dict
+from .config import ActorConfig, _from_dict, is_count
 from .data.episodes import EpisodeDataset
 from .nn import DeterministicActor
 from .resume import resume_path
-from .trainer import (DEFAULT_CHECKPOINT_INTERVAL_S, STOP_COMPLETE, MetricsLog, StagedRun, StepFn, action_bounds,
-                      normalise_actions, resolve_device, run_within_limits, seed_everything)
+from .trainer import (DEFAULT_CHECKPOINT_INTERVAL_S, SNAPSHOT_STORAGE_DTYPE, STOP_COMPLETE, MetricsLog, StagedRun,
+                      StepFn, action_bounds, normalise_actions, resolve_device, run_within_limits, seed_everything)
 
 if TYPE_CHECKING:
     from .policies import BCPolicy
@@ -61,8 +63,9 @@ if TYPE_CHECKING:
 ALGORITHM = "bc"
 _PREFIX = "bc"  # tensor names in model.safetensors: bc.actor.*, bc.obs_mean, bc.obs_std
 
-#: BCConfig fields a resumed run may change (``steps``: raised, or lowered to no fewer than the steps done).
-RESUMABLE_OVERRIDES = ("steps",)
+#: BCConfig fields a resumed run may change (``steps``: raised, or lowered to no fewer than the steps done;
+#: ``snapshot_interval``).
+RESUMABLE_OVERRIDES = ("steps", "snapshot_interval")
 
 
 @dataclass
@@ -81,6 +84,7 @@ class BCConfig:
     capture: Literal["auto", "cuda-graph", "none"] = "auto"  # CUDA-graph the training step on CUDA
     tf32: bool = True  # CUDA float32 matmuls on TF32 tensor cores, as TensorFlow (the authors') does by default
     log_interval: int = 1000  # steps between logged metrics (the only host reads of the loss)
+    snapshot_interval: int = 0  # steps between float16 policy snapshots (OUT/snapshots/; 0: none)
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, list):
@@ -100,6 +104,7 @@ class BCConfig:
              "observation_std_eps must be > 0 when normalize_observations is on (constant features have std 0)"),
             (self.capture in ("auto", "cuda-graph", "none"), "capture must be auto, cuda-graph or none"),
             (self.log_interval >= 1, "log_interval must be >= 1"),
+            (is_count(self.snapshot_interval), "snapshot_interval must be an integer >= 0 (0: no snapshots)"),
         ]
         for ok, message in checks:
             if not ok:
@@ -305,12 +310,18 @@ class BCRun(StagedRun):
         learner, sampler, batch = self.learner, self.sampler, self.config.batch_size
         return lambda: learner.update(*sampler.sample(batch))
 
-    def _metadata(self, mse: float) -> CheckpointMetadata:
+    def _metadata(self, mse: float | None, snapshot_step: int | None = None) -> CheckpointMetadata:
+        training: dict[str, Any] = {"steps": self.config.steps, "bc_seconds": self.timings["bc_seconds"],
+                                    "dataset_mse": mse}
+        if snapshot_step is not None:
+            training = {"steps": snapshot_step, "snapshot": True}
         return CheckpointMetadata(
             env_id=self.env_id, observation_space=self.observation_space, action_space=self.action_space,
-            adapter=dict(self.dataset.adapter), dataset=self.record,
-            training={"steps": self.config.steps, "bc_seconds": self.timings["bc_seconds"], "dataset_mse": mse},
+            adapter=dict(self.dataset.adapter), dataset=self.record, training=training,
         )
+
+    def _save_snapshot(self, path: Path, step: int) -> None:
+        save_bc_checkpoint(path, self.learner, self._metadata(None, step), storage_dtype=SNAPSHOT_STORAGE_DTYPE)
 
     def _result(self, mse: float, reason: str, resume_point: Path | None) -> BCResult:
         return BCResult(self.learner, self._metadata(mse), self.out_path, {"bc_seconds": self.timings["bc_seconds"]},
@@ -400,6 +411,7 @@ def save_bc_checkpoint(
     learner: BCLearner,
     metadata: CheckpointMetadata | Mapping[str, Any] | None = None,
     include_optimizer: bool = False,
+    storage_dtype: str = "float32",
 ) -> Path:
     """Write a BC checkpoint directory, atomically (see :func:`yoeo_policies.checkpoint.write_checkpoint`).
 
@@ -410,18 +422,23 @@ def save_bc_checkpoint(
         metadata: environment, spaces, adapter, dataset and progress (a dict of ``CheckpointMetadata`` fields is
             accepted).
         include_optimizer: also write ``optimizer.safetensors``.
+        storage_dtype: ``"float16"`` stores the network in half precision (not with ``include_optimizer``).
 
     Returns:
         the directory.
     """
+    check_storage_dtype(storage_dtype)
     entries = {
         "algorithm": ALGORITHM,
         "bc_config": learner.config.to_dict(),
         "dims": {"obs_dim": int(learner.obs_dim), "act_dim": int(learner.act_dim)},
         **CheckpointMetadata.coerce(metadata).to_json(),
     }
-    tensors = {f"{_PREFIX}.{key}": value.detach().to("cpu").contiguous()
-               for key, value in learner.state_dict().items()}
+    tensors = stored_tensors({f"{_PREFIX}.{key}": value.detach().to("cpu").contiguous()
+                              for key, value in learner.state_dict().items()}, storage_dtype, Path(directory),
+                             include_optimizer)
+    if storage_dtype != "float32":
+        entries["storage_dtype"] = storage_dtype
     return write_checkpoint(directory, entries, tensors, optimizer_payload(learner) if include_optimizer else None)
 
 

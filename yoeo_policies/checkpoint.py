@@ -389,6 +389,7 @@ def save_checkpoint(
     metadata: CheckpointMetadata | Mapping[str, Any] | None = None,
     include_optimizer: bool = False,
     modules: Sequence[str] | None = None,
+    storage_dtype: str = "float32",
 ) -> Path:
     """Write ``learner`` and ``metadata`` as a checkpoint directory, atomically.
 
@@ -403,14 +404,19 @@ def save_checkpoint(
         modules: the networks to write (recorded as ``"modules"`` in ``config.json``); default every network the
             learner has: all of :data:`MODULES`, or those a learner loaded from a slim checkpoint holds (its
             ``"full_checkpoint"`` record is carried over). Fewer than all four make a slim checkpoint.
+        storage_dtype: ``"float16"`` stores the network tensors in half precision (recorded as
+            ``"storage_dtype"``, loaded back as float32), as :func:`slim_checkpoint` does; not with
+            ``include_optimizer``.
 
     Returns:
         the directory.
 
     Raises:
         MissingModuleError: ``modules`` names a network the learner lacks (it came from a slim checkpoint).
-        ValueError: unknown module names, or ``include_optimizer`` for a slim checkpoint.
+        ValueError: unknown module names, ``include_optimizer`` for a slim or float16 checkpoint, an unknown
+            ``storage_dtype`` or values beyond its range.
     """
+    check_storage_dtype(storage_dtype)
     absent = absent_modules(learner)
     if modules is None:
         modules = tuple(name for name in MODULES if name not in absent)
@@ -429,8 +435,21 @@ def save_checkpoint(
     if modules != MODULES:
         full = next((getattr(learner, name).full_checkpoint for name in absent), None)
         entries["full_checkpoint"] = full
-    return write_checkpoint(directory, entries, _model_tensors(learner, modules),
-                            optimizer_payload(learner) if include_optimizer else None)
+    tensors = stored_tensors(_model_tensors(learner, modules), storage_dtype, Path(directory), include_optimizer)
+    if storage_dtype != "float32":
+        entries["storage_dtype"] = storage_dtype
+    return write_checkpoint(directory, entries, tensors, optimizer_payload(learner) if include_optimizer else None)
+
+
+def stored_tensors(tensors: Mapping[str, torch.Tensor], storage_dtype: str, directory: Path,
+                   include_optimizer: bool = False) -> dict[str, torch.Tensor]:
+    """``tensors`` as a checkpoint in ``storage_dtype`` stores them (see :func:`save_checkpoint`)."""
+    if storage_dtype == "float32":
+        return dict(tensors)
+    if include_optimizer:
+        raise ValueError(f"a {storage_dtype} checkpoint holds no optimiser state: training resumes from float32 "
+                         "tensors only")
+    return _stored_as(tensors, storage_dtype, directory)
 
 
 def write_checkpoint(

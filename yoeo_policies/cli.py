@@ -142,6 +142,8 @@ def _bc_config_from_args(args: argparse.Namespace) -> BCConfig:
     config = _base_config(args, BCConfig, BCConfig(seed=0 if args.seed is None else args.seed))
     if args.steps is not None:
         config.steps = args.steps
+    if args.snapshot_interval is not None:
+        config.snapshot_interval = args.snapshot_interval
     config.validate()
     return config
 
@@ -155,6 +157,8 @@ def _config_from_args(args: argparse.Namespace, dataset_id: str) -> YOEOConfig:
         config.action_value.steps = args.q_steps
     if args.regularizer_weight is not None:
         config.action_value.regularizer_weight = args.regularizer_weight
+    if args.snapshot_interval is not None:
+        config.snapshot_interval = args.snapshot_interval
     config.validate()
     return config
 
@@ -363,6 +367,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--value-steps", type=int, default=None, help="stage-1 steps (default 1M)")
     p.add_argument("--q-steps", type=int, default=None, help="stage-2 steps (default 1M)")
     p.add_argument("--regularizer-weight", type=float, default=None, help="lambda (default 0.1, 1.0 medium-expert)")
+    p.add_argument("--snapshot-interval", type=int, default=None, metavar="STEPS",
+                   help="write a float16 policy snapshot every STEPS steps of the last stage (YOEO: stage 2) into "
+                        "OUT/snapshots/, for learning curves (yoeo suite-curve); default none")
     p.add_argument("--download", action="store_true", help="allow downloading a Minari dataset")
     p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                    help="stop after this many seconds of this call, write the resume point DIR/resume/ and print "

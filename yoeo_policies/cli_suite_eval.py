@@ -1,5 +1,6 @@
-"""``yoeo suite-evaluate``, ``yoeo suite-report`` and ``yoeo suite-publish``: evaluate a ``yoeo train-suite``
-directory, aggregate it per dataset next to the paper's Table 1, and publish its policies."""
+"""``yoeo suite-evaluate``, ``yoeo suite-report``, ``yoeo suite-curve`` and ``yoeo suite-publish``: evaluate a
+``yoeo train-suite`` directory, aggregate it per dataset next to the paper's Table 1, draw its learning curves, and
+publish its policies."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from .suite_eval import SuiteEvalError
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
-    """Register ``suite-evaluate``, ``suite-report`` and ``suite-publish``."""
+    """Register ``suite-evaluate``, ``suite-report``, ``suite-curve`` and ``suite-publish``."""
     p = subparsers.add_parser(
         "suite-evaluate", help="evaluate every finished run of a train-suite directory (actor, non-parametric, BC)",
         description="Evaluate YOEO's actor and non-parametric policy and BC's policy of every finished run of a "
@@ -33,6 +34,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--storage-dtype", default="float32", choices=list(STORAGE_DTYPES),
                    help="float16: evaluate each run's float16 slim copy (cut into OUT/<run>/checkpoint-float16, "
                         "results in eval-float16/), for suite-publish --slim --storage-dtype float16")
+    p.add_argument("--snapshots", action="store_true",
+                   help="also evaluate the policy snapshots the runs wrote during training (snapshot_interval), "
+                        "packed with their task's policies; results in OUT/<run>/snapshot-eval/, for suite-curve")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_suite_evaluate)
 
@@ -49,6 +53,20 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
                    help="float16: the scores of the runs' float16 slim copies (yoeo suite-evaluate --storage-dtype "
                         "float16), as suite-publish --slim --storage-dtype float16 ships them")
     p.set_defaults(func=cmd_suite_report)
+
+    p = subparsers.add_parser(
+        "suite-curve", help="learning curves: each policy's score against its training steps, and where it stops",
+        description="For every finished run: the scores of its evaluated snapshots (yoeo suite-evaluate "
+                    "--snapshots) and of its final checkpoint against the steps of its last stage (YOEO: stage "
+                    "2), the best score and the first step within two standard errors of it; a table, JSON and "
+                    "a plot (PNG).")
+    p.add_argument("out", nargs="+", help="train-suite directories")
+    p.add_argument("--storage-dtype", default="float32", choices=list(STORAGE_DTYPES),
+                   help="whose final evaluations end each curve: float16 (the float16 copies, scored as the "
+                        "float16 snapshots are) or float32")
+    p.add_argument("--out-json", default=None, help="write the curves as JSON here")
+    p.add_argument("--out-png", default=None, help="write the plot (PNG) here")
+    p.set_defaults(func=cmd_suite_curve)
 
     p = subparsers.add_parser(
         "suite-publish", help="publish a suite's evaluated YOEO and BC policies, one id each per dataset",
@@ -82,7 +100,8 @@ def cmd_suite_evaluate(args: argparse.Namespace) -> int:
     result = evaluate_suite(args.out, episodes=args.episodes, backend=args.backend, device=args.device,
                             seed=args.seed, runs=args.runs, force=args.force, max_episode_steps=args.max_episode_steps,
                             dataset_overrides=_overrides(args.dataset), num_envs=args.num_envs,
-                            progress=not args.no_progress, storage_dtype=args.storage_dtype)
+                            progress=not args.no_progress, storage_dtype=args.storage_dtype,
+                            snapshots=args.snapshots)
     print(result.table())
     where = "eval" if args.storage_dtype == "float32" else f"eval-{args.storage_dtype}"
     print(f"{len(result.evaluated)} evaluated, {len(result.skipped)} already done (--force evaluates them again); "
@@ -96,6 +115,16 @@ def cmd_suite_report(args: argparse.Namespace) -> int:
     report = build_report(args.out, storage_dtype=args.storage_dtype)
     print(report.markdown(), end="")
     for path in write_report(report, args.out_md, args.out_png, args.out_json):
+        print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+def cmd_suite_curve(args: argparse.Namespace) -> int:
+    from .suite_curve import build_curves, write_curves
+
+    curves = build_curves(args.out, storage_dtype=args.storage_dtype)
+    print(curves.table())
+    for path in write_curves(curves, args.out_json, args.out_png):
         print(f"wrote {path}", file=sys.stderr)
     return 0
 

@@ -93,6 +93,7 @@ class YOEOConfig:
     tf32: bool = True  # CUDA float32 matmuls on TF32 tensor cores, as TensorFlow (the authors') does by default
     weight_grad_splits: int = 1  # row blocks of the ensembles' weight-gradient matmuls (GPU occupancy; same maths)
     log_interval: int = 1000  # steps between logged metrics
+    snapshot_interval: int = 0  # stage-2 steps between float16 policy snapshots (OUT/snapshots/; 0: none)
     diagnostics_states: int = 5000  # dataset states used for the Monte-Carlo diagnostics
 
     def __post_init__(self) -> None:
@@ -127,6 +128,7 @@ class YOEOConfig:
             (self.compile_losses in ("auto", True, False), "compile_losses must be 'auto', true or false"),
             (self.value.steps >= 0 and self.action_value.steps >= 0, "steps must be >= 0"),
             (self.log_interval >= 1, "log_interval must be >= 1"),
+            (is_count(self.snapshot_interval), "snapshot_interval must be an integer >= 0 (0: no snapshots)"),
             (isinstance(self.weight_grad_splits, int) and not isinstance(self.weight_grad_splits, bool)
              and self.weight_grad_splits >= 1, "weight_grad_splits must be an integer >= 1"),
         ]
@@ -167,6 +169,11 @@ class YOEOConfig:
         if "medium-expert" in dataset_id or "medium_expert" in dataset_id:
             config.action_value.regularizer_weight = 1.0
         return config
+
+
+def is_count(value: Any) -> bool:
+    """Whether ``value`` is an integer >= 0 (not a bool)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
 def flatten_config(data: Any, prefix: str = "") -> dict[str, Any]:

@@ -22,7 +22,7 @@ import json
 import math
 import os
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -33,8 +33,10 @@ from .checkpoint import STORAGE_DTYPES, CheckpointError, read_config, slim_check
 from .checkpoint import storage_dtype as checkpoint_storage_dtype  # (storage_dtype names the arguments here)
 from .data.episodes import EpisodeDataset
 from .suite import PLAN_FILE, STATUS_FILE, finished_run_state
+from .trainer import SNAPSHOT_DIR
 
 EVAL_DIR = "eval"
+SNAPSHOT_EVAL_DIR = "snapshot-eval"
 DATASET_FILE = "dataset.json"
 EVAL_FORMAT = "yoeo-suite-eval"
 EVAL_VERSION = 1
@@ -66,6 +68,9 @@ class SuiteRun:
         storage_dtype: ``"float32"``: the run's own checkpoint and its evaluations; ``"float16"``: its float16
             slim copy (``OUT/<name>/checkpoint-float16``, made by :meth:`cut_copy`) and that copy's evaluations
             (``OUT/<name>/eval-float16``), for publishing half-size revisions scored as they ship.
+        snapshot: a policy snapshot the run wrote during training (``OUT/<name>/snapshots/<snapshot>``, float16,
+            see ``snapshot_interval``) instead of its final checkpoint; its evaluations go to
+            ``OUT/<name>/snapshot-eval/<snapshot>/`` (:func:`snapshots_of`).
     """
 
     name: str
@@ -76,6 +81,12 @@ class SuiteRun:
     run_dir: Path
     config: dict[str, Any] = field(default_factory=dict, compare=False)
     storage_dtype: str = "float32"
+    snapshot: str | None = None
+
+    @property
+    def label(self) -> str:
+        """The run's name, or ``<name>@<snapshot>`` for a snapshot."""
+        return self.name if self.snapshot is None else f"{self.name}@{self.snapshot}"
 
     @property
     def trained_checkpoint_dir(self) -> Path:
@@ -84,14 +95,20 @@ class SuiteRun:
 
     @property
     def checkpoint_dir(self) -> Path:
-        """The checkpoint evaluated and published: ``OUT/<name>/checkpoint``, or ``checkpoint-float16``."""
+        """The checkpoint evaluated and published: ``OUT/<name>/checkpoint``, or ``checkpoint-float16`` (a
+        snapshot's: ``OUT/<name>/snapshots/<snapshot>``)."""
+        if self.snapshot is not None:
+            return self.run_dir / SNAPSHOT_DIR / self.snapshot
         if self.storage_dtype == "float32":
             return self.trained_checkpoint_dir
         return self.run_dir / f"checkpoint-{self.storage_dtype}"
 
     @property
     def eval_dir(self) -> Path:
-        """``OUT/<name>/eval`` (``eval-float16`` for the float16 copy)."""
+        """``OUT/<name>/eval`` (``eval-float16`` for the float16 copy, ``snapshot-eval/<snapshot>`` for a
+        snapshot)."""
+        if self.snapshot is not None:
+            return self.run_dir / SNAPSHOT_EVAL_DIR / self.snapshot
         return self.run_dir / (EVAL_DIR if self.storage_dtype == "float32" else f"{EVAL_DIR}-{self.storage_dtype}")
 
     @property
@@ -101,15 +118,28 @@ class SuiteRun:
         return f"{self.run_dir.parent.name}/{self.name}/checkpoint"
 
     @property
+    def last_stage_steps(self) -> int | None:
+        """The steps of the run's last stage (YOEO's stage 2, BC's one) that the evaluated checkpoint holds, as
+        its ``config.json`` records them; ``None`` when unreadable."""
+        try:
+            training = read_config(self.checkpoint_dir).get("training") or {}
+        except CheckpointError:
+            return None
+        steps = training.get("stage2_steps" if self.algorithm == "yoeo" else "steps")
+        return None if steps is None else int(steps)
+
+    @property
     def finished(self) -> bool:
-        """The run wrote its final checkpoint."""
+        """The run wrote its final checkpoint (a snapshot: the snapshot exists)."""
+        if self.snapshot is not None:
+            return (self.checkpoint_dir / "config.json").is_file()
         return (self.trained_checkpoint_dir / "config.json").is_file() and (
             self.status == "complete" or finished_run_state(self.run_dir) is not None)
 
     def cut_copy(self) -> None:
         """Make (or remake, when training rewrote the checkpoint since) the float16 slim copy this run stands for;
-        nothing for float32."""
-        if self.storage_dtype == "float32":
+        nothing for float32 or a snapshot (written in float16 already)."""
+        if self.storage_dtype == "float32" or self.snapshot is not None:
             return
         source = read_config(self.trained_checkpoint_dir)
         try:
@@ -178,6 +208,15 @@ def read_suite(out_dir: str | os.PathLike[str], storage_dtype: str = "float32") 
             seed=int(spec.get("seed", entry.get("seed", 0))), status=str(entry.get("status", "unknown")),
             run_dir=out / entry["name"], config=dict(configs.get(entry["name"], {})), storage_dtype=storage_dtype))
     return runs
+
+
+def snapshots_of(run: SuiteRun) -> list[SuiteRun]:
+    """The policy snapshots a run wrote during training (``snapshot_interval``), in step order."""
+    root = run.run_dir / SNAPSHOT_DIR
+    if run.snapshot is not None or not root.is_dir():
+        return []
+    names = sorted(p.name for p in root.iterdir() if (p / "config.json").is_file())
+    return [replace(run, snapshot=name) for name in names]
 
 
 def select_runs(runs: Sequence[SuiteRun], names: Sequence[str] | None) -> tuple[list[SuiteRun], list[str]]:
@@ -311,7 +350,7 @@ class PolicyOutcome:
     """One policy of a suite run after :func:`evaluate_suite`.
 
     Attributes:
-        run: the run's name.
+        run: the run's name (``<name>@<snapshot>`` for a snapshot).
         kind: ``"actor"``, ``"nonparametric"`` or ``"bc"``.
         task: the Gymnasium id it was evaluated on.
         path: its evaluation JSON.
@@ -368,7 +407,7 @@ def _summary_numbers(payload: Mapping[str, Any]) -> tuple[float | None, float | 
 
 def _outcome(run: SuiteRun, kind: str, payload: Mapping[str, Any], status: str) -> PolicyOutcome:
     score, mean_return = _summary_numbers(payload)
-    return PolicyOutcome(run.name, kind, payload.get("task"), run.eval_path(kind), status, score, mean_return)
+    return PolicyOutcome(run.label, kind, payload.get("task"), run.eval_path(kind), status, score, mean_return)
 
 
 def _default_loader(spec: str) -> EpisodeDataset:
@@ -399,6 +438,7 @@ def evaluate_suite(
     num_envs: int | None = None,
     progress: bool = True,
     storage_dtype: str = "float32",
+    snapshots: bool = False,
 ) -> SuiteEvalResult:
     """Evaluate the policies of every finished run of a suite, one ``evaluate_many`` call per task.
 
@@ -422,6 +462,9 @@ def evaluate_suite(
         storage_dtype: ``"float16"`` evaluates each run's float16 slim copy, cut first where missing or stale
             (``OUT/<name>/checkpoint-float16``, results in ``eval-float16/``), for ``suite-publish
             --storage-dtype float16``.
+        snapshots: also evaluate the policy snapshots each chosen run wrote during training
+            (``snapshot_interval``), packed with the final policies of their task, for a learning curve
+            (``yoeo suite-curve``).
 
     Returns:
         every selected policy with its status and score.
@@ -467,24 +510,25 @@ def evaluate_suite(
             digests[spec] = datasets[spec].sha256()
         return datasets[spec]
 
+    targets = list(chosen) + ([s for run in chosen for s in snapshots_of(run)] if snapshots else [])
     configs: dict[str, dict[str, Any]] = {}
-    for run in chosen:
+    for run in targets:
         try:
             run.cut_copy()
-            configs[run.name] = read_config(run.checkpoint_dir)
+            configs[run.label] = read_config(run.checkpoint_dir)
         except (CheckpointError, ValueError) as exc:  # (ValueError: weights beyond float16's range)
-            raise SuiteEvalError(f"run {run.name!r}: {exc}") from exc
+            raise SuiteEvalError(f"run {run.label!r}: {exc}") from exc
     by_env: dict[str, list[SuiteRun]] = defaultdict(list)
-    for run in chosen:
-        by_env[str(configs[run.name].get("env_id") or "")].append(run)
+    for run in targets:
+        by_env[str(configs[run.label].get("env_id") or "")].append(run)
     if "" in by_env:
-        raise SuiteEvalError(f"run(s) {', '.join(r.name for r in by_env['']) }: the checkpoint records no env_id; "
+        raise SuiteEvalError(f"run(s) {', '.join(r.label for r in by_env['']) }: the checkpoint records no env_id; "
                              "evaluate them one by one with `yoeo evaluate DIR --task ID`")
 
     outcomes: list[PolicyOutcome] = []
     pending: dict[str, list[_Pending]] = defaultdict(list)
-    for run in chosen:
-        config = configs[run.name]
+    for run in targets:
+        config = configs[run.label]
         files = _evaluated_files(config)
         for kind in run.policy_kinds:
             existing = read_eval(run.eval_path(kind))
@@ -500,14 +544,15 @@ def evaluate_suite(
         # task by task: the task's datasets are loaded, all its policies share one batch, then they are released
         for env_id in sorted(by_env):
             for run in by_env[env_id]:
-                _write_dataset_info(run, configs[run.name], dataset_for, overrides)
+                if run.snapshot is None:
+                    _write_dataset_info(run, configs[run.label], dataset_for, overrides)
             groups: dict[str, list[tuple[_Pending, Any]]] = defaultdict(list)
             for item in pending.get(env_id, []):
                 policy = _load_policy(item, torch_device, dataset_for, digests, overrides)
                 declared = policy_task_kwargs(policy, env_id)
                 groups[json.dumps(declared[0] if declared else {}, sort_keys=True)].append((item, policy))
             for members in groups.values():
-                named = {f"{item.run.name}/{item.kind}": policy for item, policy in members}
+                named = {f"{item.run.label}/{item.kind}": policy for item, policy in members}
                 done_before = bar.n
 
                 def report(done: list[int], base: int = done_before) -> None:
@@ -529,7 +574,7 @@ def evaluate_suite(
             datasets.clear()
     finally:
         bar.close()
-    position = {(r.name, k): i for i, r in enumerate(chosen) for k in SUITE_POLICY_KINDS[r.algorithm]}
+    position = {(r.label, k): i for i, r in enumerate(targets) for k in SUITE_POLICY_KINDS[r.algorithm]}
     outcomes.sort(key=lambda p: position[(p.run, p.kind)])
     return SuiteEvalResult(out, options, outcomes, notes)
 
@@ -583,13 +628,14 @@ def _load_policy(item: _Pending, torch_device: str, dataset_for: Callable[[Suite
         record = metadata.dataset or DatasetRecord.from_dataset(dataset)
         return NonParametricPolicy(learner, dataset, metadata=metadata, dataset_record=record)
     except CheckpointError as exc:
-        raise SuiteEvalError(f"run {item.run.name!r} ({item.kind}): {exc}") from exc
+        raise SuiteEvalError(f"run {item.run.label!r} ({item.kind}): {exc}") from exc
 
 
 def _suite_block(item: _Pending, options: EvalOptions) -> dict[str, Any]:
     return {
         "format": {"name": EVAL_FORMAT, "version": EVAL_VERSION},
         "run": item.run.name,
+        "snapshot": item.run.snapshot,
         "kind": item.kind,
         "algorithm": item.run.algorithm,
         "training_seed": item.run.seed,
@@ -630,6 +676,6 @@ def _write_dataset_info(run: SuiteRun, config: Mapping[str, Any], dataset_for: C
     })
 
 
-__all__ = ["DATASET_FILE", "EVAL_DIR", "EvalOptions", "PolicyOutcome", "SUITE_POLICY_KINDS", "SuiteEvalError",
+__all__ = ["DATASET_FILE", "EVAL_DIR", "SNAPSHOT_EVAL_DIR", "EvalOptions", "PolicyOutcome", "SUITE_POLICY_KINDS", "SuiteEvalError",
            "SuiteEvalResult", "SuiteRun", "dataset_score", "evaluate_suite", "is_current", "read_eval",
-           "read_suite", "select_runs"]
+           "read_suite", "select_runs", "snapshots_of"]

@@ -44,7 +44,16 @@ DEFAULT_CHECKPOINT_INTERVAL_S = 120.0
 
 #: Config fields a resumed YOEO run may change (every other field must match the resume point's). A stage's
 #: steps may be raised, or lowered to no fewer than the steps it has done; a finished stage's steps stay.
-RESUMABLE_OVERRIDES = ("value.steps", "action_value.steps")
+RESUMABLE_OVERRIDES = ("value.steps", "action_value.steps", "snapshot_interval")
+
+SNAPSHOT_DIR = "snapshots"
+#: Snapshots are what a shipped revision is: the policies' networks in half precision.
+SNAPSHOT_STORAGE_DTYPE = "float16"
+
+
+def snapshot_path(out_dir: str | Path, stage: str, step: int) -> Path:
+    """``OUT/snapshots/<stage>-<step, 8 digits>``: a run's policy snapshot at ``step`` of its last stage."""
+    return Path(out_dir) / SNAPSHOT_DIR / f"{stage}-{step:08d}"
 
 
 @dataclass
@@ -210,15 +219,17 @@ class StageRunner:
         steps_done: steps already done (a resumed stage).
         seconds: wall seconds already spent on them.
         progress: show a progress bar.
+        on_step: called with the stage's step count after every step (on the run's stream).
     """
 
     def __init__(self, name: str, step_fn: StepFn, steps: int, config: LoopSettings, device: torch.device,
-                 log: MetricsLog, steps_done: int = 0, seconds: float = 0.0, progress: bool = False) -> None:
+                 log: MetricsLog, steps_done: int = 0, seconds: float = 0.0, progress: bool = False,
+                 on_step: Callable[[int], None] | None = None) -> None:
         if not 0 <= steps_done <= steps:
             raise ValueError(f"{name}: steps_done must be between 0 and {steps}, got {steps_done}")
         self.name, self.steps, self.config = name, steps, config
         self.step_fn: StepFn | None = step_fn
-        self.device, self.log, self.progress = device, log, progress
+        self.device, self.log, self.progress, self.on_step = device, log, progress, on_step
         self.steps_done, self.seconds = steps_done, seconds
         self.capture = should_capture(config.capture, device) and steps - steps_done > 8
         self._step: CapturedStep | None = None
@@ -268,6 +279,8 @@ class StageRunner:
     def _after_step(self, metrics: dict[str, torch.Tensor]) -> None:
         self.steps_done += 1
         done = self.steps_done
+        if self.on_step is not None:
+            self.on_step(done)
         if done % self.config.log_interval == 0 or done == self.steps:
             now = time.perf_counter()
             last_time, last_step = self._mark or (now, done)
@@ -400,7 +413,22 @@ class StagedRun:
         step_fn = self._step_fn(stage) if done < total else _no_step_left(stage)
         self.runner: StageRunner | None = StageRunner(
             stage, step_fn, total, self.config, self.device, self.log,
-            steps_done=done, seconds=self.timings[f"{stage}_seconds"], progress=self.progress)
+            steps_done=done, seconds=self.timings[f"{stage}_seconds"], progress=self.progress,
+            on_step=self._snapshot_hook(stage))
+
+    def _snapshot_hook(self, stage: str) -> Callable[[int], None] | None:
+        """Every ``config.snapshot_interval`` steps of the last stage (before its last step, which the final
+        checkpoint records): a float16 policy snapshot in ``OUT/snapshots/`` (:func:`snapshot_path`)."""
+        interval = int(getattr(self.config, "snapshot_interval", 0))
+        out_path = self.out_path
+        if not interval or out_path is None or stage != self.stages[-1]:
+            return None
+
+        def hook(done: int) -> None:
+            if done % interval == 0 and done < self._total(stage):
+                self._save_snapshot(snapshot_path(out_path, stage, done), done)
+
+        return hook
 
     def _total(self, stage: str) -> int:
         return int(field_value(self.config.to_dict(), self.step_fields[stage]))
@@ -416,6 +444,10 @@ class StagedRun:
 
     def _end_stage(self, stage: str) -> None:
         """Called once when ``stage`` has run all its steps (before the next one starts)."""
+
+    def _save_snapshot(self, path: Path, step: int) -> None:
+        """Write the policies as they are at ``step`` of the last stage (float16, what they need only)."""
+        raise NotImplementedError
 
     def _extra_state(self) -> dict[str, Any]:
         """JSON state of the subclass kept in the resume point (NaN allowed)."""
@@ -622,6 +654,13 @@ class YOEORun(StagedRun):
         # stage 2's step evaluates the frozen Y over the dataset once, here (at the stage's start or on resume)
         with cuda_matmul_tf32(self.config.tf32):
             return training_step(self.learner, self.sampler, self.config.batch_size, stage)
+
+    def _save_snapshot(self, path: Path, step: int) -> None:
+        from .checkpoint import SLIM_MODULES, save_checkpoint
+
+        save_checkpoint(path, self.learner, _metadata(self.dataset, self.config, self.observation_space,
+                                                      self.action_space, self.timings, self.env_id, step),
+                        modules=SLIM_MODULES, storage_dtype=SNAPSHOT_STORAGE_DTYPE)
 
     def _end_stage(self, stage: str) -> None:
         if stage == "stage1":
@@ -833,15 +872,23 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
+def _metadata(dataset: EpisodeDataset, config: YOEOConfig, observation_space: Any, action_space: Any,
+              timings: dict[str, float], env_id: str | None, snapshot_step: int | None = None) -> Any:
+    """The checkpoint metadata of a run (``snapshot_step``: of its snapshot at that stage-2 step)."""
+    from .checkpoint import CheckpointMetadata, DatasetRecord
+
+    training: dict[str, Any] = {"stage1_steps": config.value.steps, "stage2_steps": config.action_value.steps,
+                                **timings}
+    if snapshot_step is not None:  # (the timings are the last chunk's, not the snapshot's: left out)
+        training = {"stage1_steps": config.value.steps, "stage2_steps": snapshot_step, "snapshot": True}
+    return CheckpointMetadata(env_id=env_id, observation_space=observation_space, action_space=action_space,
+                              adapter=dict(dataset.adapter), dataset=DatasetRecord.from_dataset(dataset),
+                              training=training)
+
+
 def _save(out_path: Path, learner: YOEOLearner, dataset: EpisodeDataset, config: YOEOConfig,
           observation_space: Any, action_space: Any, timings: dict[str, float], env_id: str | None) -> None:
-    from .checkpoint import CheckpointMetadata, DatasetRecord, save_checkpoint
+    from .checkpoint import save_checkpoint
 
-    save_checkpoint(out_path / "checkpoint", learner, CheckpointMetadata(
-        env_id=env_id,
-        observation_space=observation_space,
-        action_space=action_space,
-        adapter=dict(dataset.adapter),
-        dataset=DatasetRecord.from_dataset(dataset),
-        training={"stage1_steps": config.value.steps, "stage2_steps": config.action_value.steps, **timings},
-    ))
+    save_checkpoint(out_path / "checkpoint", learner,
+                    _metadata(dataset, config, observation_space, action_space, timings, env_id))

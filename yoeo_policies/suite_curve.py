@@ -1,0 +1,263 @@
+"""Learning curves of a suite: each policy's D4RL-normalised score against the steps of its last training stage.
+
+A run trained with ``snapshot_interval`` writes float16 policy snapshots on the way (``OUT/<run>/snapshots/``);
+``yoeo suite-evaluate --snapshots`` scores them beside the final checkpoint. This module gathers those scores into
+one curve per policy (YOEO's actor and non-parametric policy over stage-2 steps, BC's policy over its steps), finds
+where each curve stops improving, and draws them.
+
+"Stops improving" is measured, not guessed: the *plateau step* of a curve is the first step whose score is within
+two standard errors (over episodes) of the curve's best score, i.e. no later point is clearly better.
+
+    yoeo suite-curve runs/suite_hopper runs/suite_walker2d --storage-dtype float16 --out runs/curves
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+from ._io import atomic_write_bytes, atomic_write_text
+from .checkpoint import CheckpointError, read_config
+from .suite_eval import SuiteEvalError, SuiteRun, read_eval, read_suite, snapshots_of
+
+CURVE_FORMAT = "yoeo-suite-curve"
+CURVE_VERSION = 1
+#: A point within this many standard errors of the best one counts as reaching it (see :attr:`Curve.plateau_step`).
+PLATEAU_STDERRS = 2.0
+_STAGE = {"yoeo": "stage2", "bc": "bc"}
+_KIND_STYLE = {"actor": ("YOEO π_φ", "tab:blue"), "nonparametric": ("YOEO π~", "tab:green"),
+               "bc": ("BC", "tab:orange")}
+
+
+@dataclass(frozen=True)
+class CurvePoint:
+    """One evaluation on a curve.
+
+    Attributes:
+        step: steps of the run's last stage (YOEO's stage 2, BC's only stage) the evaluated networks had.
+        score: mean D4RL-normalised score over the episodes.
+        stderr: its standard error over episodes (``None`` with one episode).
+        mean_return: mean episode return.
+        episodes: episodes evaluated.
+        backend: the evaluation backend.
+        final: the run's final checkpoint (else a snapshot).
+    """
+
+    step: int
+    score: float
+    stderr: float | None
+    mean_return: float | None
+    episodes: int
+    backend: str | None
+    final: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"step": self.step, "score": self.score, "stderr": self.stderr, "mean_return": self.mean_return,
+                "episodes": self.episodes, "backend": self.backend, "final": self.final}
+
+
+@dataclass
+class Curve:
+    """One policy of one run, its points in step order."""
+
+    suite: str
+    run: str
+    algorithm: str
+    kind: str
+    dataset: str
+    seed: int
+    stage: str
+    points: list[CurvePoint] = field(default_factory=list)
+
+    @property
+    def best(self) -> CurvePoint | None:
+        """The point with the highest score."""
+        return max(self.points, key=lambda p: p.score, default=None)
+
+    @property
+    def plateau_step(self) -> int | None:
+        """The first step whose score is within :data:`PLATEAU_STDERRS` standard errors of the best score (the
+        larger of the two points' standard errors); ``None`` without points."""
+        best = self.best
+        if best is None:
+            return None
+        for point in self.points:
+            spread = max(point.stderr or 0.0, best.stderr or 0.0)
+            if point.score >= best.score - PLATEAU_STDERRS * spread:
+                return point.step
+        return best.step
+
+    def to_dict(self) -> dict[str, Any]:
+        best = self.best
+        return {"suite": self.suite, "run": self.run, "algorithm": self.algorithm, "kind": self.kind,
+                "dataset": self.dataset, "seed": self.seed, "stage": self.stage,
+                "best_step": None if best is None else best.step, "best_score": None if best is None else best.score,
+                "plateau_step": self.plateau_step, "points": [p.to_dict() for p in self.points]}
+
+
+@dataclass
+class SuiteCurves:
+    """Every curve of one or more suites."""
+
+    curves: list[Curve]
+    storage_dtype: str
+    notes: list[str] = field(default_factory=list)
+
+    def table(self) -> str:
+        """One line per curve: its scores at each step (``*``: the best), the best and the plateau step."""
+        lines = []
+        for curve in self.curves:
+            best = curve.best
+            cells = [f"{_compact(p.step)}: {p.score:.1f}{'*' if p is best else ''}" for p in curve.points]
+            lines.append(f"{curve.run} {curve.kind} ({curve.dataset}): " + ", ".join(cells)
+                         + (f" | best {best.score:.1f} at {_compact(best.step)}, reached within "
+                            f"{PLATEAU_STDERRS:g} s.e. at {_compact(curve.plateau_step)}" if best else ""))
+        lines += [f"note: {n}" for n in self.notes]
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"format": {"name": CURVE_FORMAT, "version": CURVE_VERSION}, "storage_dtype": self.storage_dtype,
+                "plateau_rule": f"first step within {PLATEAU_STDERRS:g} standard errors of the best score",
+                "curves": [c.to_dict() for c in self.curves], "notes": list(self.notes)}
+
+    def plot(self, path: str | os.PathLike[str]) -> Path:
+        """One panel per dataset: score against steps per policy (error bars: standard error over episodes;
+        open markers: snapshots, filled: final checkpoints), written atomically as PNG."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        if not self.curves:
+            raise SuiteEvalError("nothing to plot: no run has evaluated snapshots or checkpoints (run `yoeo "
+                                 "suite-evaluate --snapshots` first)")
+        datasets = list(dict.fromkeys(c.dataset for c in self.curves))
+        columns = min(3, len(datasets))
+        rows = math.ceil(len(datasets) / columns)
+        fig, axes = plt.subplots(rows, columns, figsize=(4.6 * columns, 3.4 * rows), squeeze=False)
+        styles = ["-", "--", ":", "-."]
+        for ax, dataset in zip(axes.flat, datasets):
+            seeds = sorted({c.seed for c in self.curves if c.dataset == dataset})
+            for curve in (c for c in self.curves if c.dataset == dataset):
+                label, color = _KIND_STYLE.get(curve.kind, (curve.kind, None))
+                steps = [p.step for p in curve.points]
+                ax.errorbar(steps, [p.score for p in curve.points], yerr=[p.stderr or 0.0 for p in curve.points],
+                            color=color, ls=styles[seeds.index(curve.seed) % len(styles)], marker="o", ms=3,
+                            mfc="white", capsize=2, lw=1.2, label=f"{label} (seed {curve.seed})")
+                finals = [p for p in curve.points if p.final]
+                ax.scatter([p.step for p in finals], [p.score for p in finals], color=color, s=18, zorder=3)
+            ax.axhline(0.0, color="black", lw=0.6)
+            ax.set_title(dataset, fontsize=9)
+            ax.set_xlabel("steps of the last stage (YOEO: stage 2)", fontsize=8)
+            ax.set_ylabel("D4RL-normalised score", fontsize=8)
+            ax.tick_params(labelsize=7)
+            ax.legend(fontsize=6)
+        for ax in list(axes.flat)[len(datasets):]:
+            ax.axis("off")
+        fig.tight_layout()
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=110)
+        plt.close(fig)
+        path = Path(path)
+        atomic_write_bytes(path, buffer.getvalue())
+        return path
+
+
+def _compact(n: int | None) -> str:
+    if n is None:
+        return "-"
+    return f"{n / 1e6:g}M" if n >= 1_000_000 and n % 10_000 == 0 else f"{n / 1e3:g}k" if n >= 1000 else str(n)
+
+
+def _point(run: SuiteRun, kind: str, final: bool) -> CurvePoint | None:
+    payload = read_eval(run.eval_path(kind))
+    step = run.last_stage_steps
+    if not payload or step is None:
+        return None
+    summary = payload.get("summary") or {}
+    d4rl = (summary.get("scores") or {}).get("d4rl") or {}
+    if d4rl.get("mean") is None:
+        return None
+    mean_return = (summary.get("return") or {}).get("mean")
+    return CurvePoint(step=step, score=float(d4rl["mean"]),
+                      stderr=None if d4rl.get("stderr") is None else float(d4rl["stderr"]),
+                      mean_return=None if mean_return is None else float(mean_return),
+                      episodes=int(summary.get("episodes") or 0), backend=payload.get("backend"), final=final)
+
+
+def build_curves(out_dirs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+                 storage_dtype: str = "float32") -> SuiteCurves:
+    """The learning curves of the finished runs of one or more suite directories.
+
+    Each curve holds the run's evaluated snapshots and its final checkpoint (``storage_dtype`` picks the final
+    checkpoint's evaluations: ``"float16"`` those of the float16 copy, scored as snapshots are). Points are
+    compared only when evaluated alike: a point whose episodes, seed or backend differ from the final one's is
+    left out and noted.
+
+    Raises:
+        SuiteEvalError: a directory that is not a suite.
+    """
+    dirs = [out_dirs] if isinstance(out_dirs, (str, os.PathLike)) else list(out_dirs)
+    curves: list[Curve] = []
+    notes: list[str] = []
+    for out in map(Path, dirs):
+        for run in read_suite(out, storage_dtype):
+            if not run.finished:
+                notes.append(f"{out.name}/{run.name}: not finished, left out")
+                continue
+            snaps = snapshots_of(run)
+            for kind in run.policy_kinds:
+                final = _point(run, kind, final=True)
+                options = _options(run, kind)
+                points = [final] if final else []
+                for snap in snaps:
+                    point = _point(snap, kind, final=False)
+                    if point is None:
+                        continue
+                    if options is not None and _options(snap, kind) != options:
+                        notes.append(f"{out.name}/{snap.label} {kind}: evaluated with other options than the "
+                                     "final checkpoint, left out")
+                        continue
+                    points.append(point)
+                if not points:
+                    continue
+                curves.append(Curve(out.name, run.name, run.algorithm, kind, _dataset_id(run), run.seed,
+                                    _STAGE[run.algorithm], sorted(points, key=lambda p: (p.step, p.final))))
+                if len(points) == 1 and snaps:
+                    notes.append(f"{out.name}/{run.name} {kind}: {len(snaps)} snapshot(s) not evaluated yet "
+                                 "(yoeo suite-evaluate --snapshots)")
+    return SuiteCurves(curves, storage_dtype, notes)
+
+
+def _dataset_id(run: SuiteRun) -> str:
+    """The id of the dataset the run's checkpoint records (its spec in the plan where it records none)."""
+    try:
+        record = read_config(run.checkpoint_dir).get("dataset") or {}
+    except CheckpointError:
+        record = {}
+    return str(record.get("id") or run.dataset)
+
+
+def _options(run: SuiteRun, kind: str) -> Any:
+    payload = read_eval(run.eval_path(kind))
+    return None if not payload else (payload.get("suite_eval") or {}).get("options")
+
+
+def write_curves(curves: SuiteCurves, out_json: str | os.PathLike[str] | None = None,
+                 out_png: str | os.PathLike[str] | None = None) -> list[Path]:
+    """Write the JSON form and the plot (each atomically) where asked; the paths."""
+    written = []
+    if out_json is not None:
+        atomic_write_text(out_json, json.dumps(curves.to_dict(), indent=2, sort_keys=True) + "\n")
+        written.append(Path(out_json))
+    if out_png is not None:
+        written.append(curves.plot(out_png))
+    return written
+
+
+__all__ = ["Curve", "CurvePoint", "PLATEAU_STDERRS", "SuiteCurves", "build_curves", "write_curves"]
