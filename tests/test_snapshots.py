@@ -150,6 +150,8 @@ def test_learning_curves_from_snapshots_and_final_checkpoints(suite, tmp_path, c
     actor = by_key[("hopper-yoeo-s0", "actor")]
     assert [(p.step, p.final) for p in actor.points] == [(3, False), (6, False), (8, True)]
     assert actor.stage == "stage2" and actor.dataset == DATASET_ID
+    info = read_eval(out / "hopper-yoeo-s0" / "eval" / "dataset.json")
+    assert actor.data_score == pytest.approx(info["score"])
     assert [p.step for p in by_key[("hopper-bc-s0", "bc")].points] == [4, 8, 10]
     expected = read_eval(out / "hopper-yoeo-s0" / "snapshot-eval" / "stage2-00000003" / "actor.json")
     assert actor.points[0].score == pytest.approx(expected["summary"]["scores"]["d4rl"]["mean"])

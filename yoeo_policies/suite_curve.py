@@ -23,7 +23,7 @@ from typing import Any, Sequence
 
 from ._io import atomic_write_bytes, atomic_write_text
 from .checkpoint import CheckpointError, read_config
-from .suite_eval import SuiteEvalError, SuiteRun, read_eval, read_suite, snapshots_of
+from .suite_eval import DATASET_FILE, SuiteEvalError, SuiteRun, read_eval, read_suite, snapshots_of
 
 CURVE_FORMAT = "yoeo-suite-curve"
 CURVE_VERSION = 1
@@ -73,6 +73,7 @@ class Curve:
     seed: int
     stage: str
     points: list[CurvePoint] = field(default_factory=list)
+    data_score: float | None = None  # the training data's own D4RL-normalised score (suite-evaluate's dataset.json)
 
     @property
     def best(self) -> CurvePoint | None:
@@ -95,7 +96,7 @@ class Curve:
     def to_dict(self) -> dict[str, Any]:
         best = self.best
         return {"suite": self.suite, "run": self.run, "algorithm": self.algorithm, "kind": self.kind,
-                "dataset": self.dataset, "seed": self.seed, "stage": self.stage,
+                "dataset": self.dataset, "seed": self.seed, "stage": self.stage, "data_score": self.data_score,
                 "best_step": None if best is None else best.step, "best_score": None if best is None else best.score,
                 "plateau_step": self.plateau_step, "points": [p.to_dict() for p in self.points]}
 
@@ -151,6 +152,10 @@ class SuiteCurves:
                             mfc="white", capsize=2, lw=1.2, label=f"{label} (seed {curve.seed})")
                 finals = [p for p in curve.points if p.final]
                 ax.scatter([p.step for p in finals], [p.score for p in finals], color=color, s=18, zorder=3)
+            data = next((c.data_score for c in self.curves if c.dataset == dataset and c.data_score is not None),
+                        None)
+            if data is not None:
+                ax.axhline(data, color="tab:gray", ls="--", lw=1.0, label="data")
             ax.axhline(0.0, color="black", lw=0.6)
             ax.set_title(dataset, fontsize=9)
             ax.set_xlabel("steps of the last stage (YOEO: stage 2)", fontsize=8)
@@ -226,8 +231,11 @@ def build_curves(out_dirs: str | os.PathLike[str] | Sequence[str | os.PathLike[s
                     points.append(point)
                 if not points:
                     continue
+                info = read_eval(run.eval_dir / DATASET_FILE) or {}
+                score = info.get("score")
                 curves.append(Curve(out.name, run.name, run.algorithm, kind, _dataset_id(run), run.seed,
-                                    _STAGE[run.algorithm], sorted(points, key=lambda p: (p.step, p.final))))
+                                    _STAGE[run.algorithm], sorted(points, key=lambda p: (p.step, p.final)),
+                                    None if score is None else float(score)))
                 if len(points) == 1 and snaps:
                     notes.append(f"{out.name}/{run.name} {kind}: {len(snaps)} snapshot(s) not evaluated yet "
                                  "(yoeo suite-evaluate --snapshots)")
