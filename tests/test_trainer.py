@@ -70,6 +70,7 @@ def test_training_writes_config_metrics_diagnostics_and_a_loadable_checkpoint(tm
     report = json.loads((tmp_path / "diagnostics.json").read_text())
     assert report["stage1"]["ensemble_mean"]["states"] == 200
     assert set(report["stage2"]["on_policy_min_q"]) >= {"correlation", "bias", "rmse"}
+    assert report["stage2"]["actor"]["states"] == 200 and 0 <= report["stage2"]["actor"]["saturated_fraction"] <= 1
     assert (tmp_path / "diagnostics.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     obs, _ = env.reset(seed=3)
@@ -107,3 +108,19 @@ def test_stage_steps_run_with_the_configured_cuda_matmul_precision_and_restore_i
         assert seen[-3:] == [tf32] * 3
         assert torch.backends.cuda.matmul.allow_tf32 == before
     assert YOEOConfig().tf32 and BCConfig().tf32
+
+
+def test_actor_diagnostics_count_saturated_action_components_and_compare_with_the_data():
+    from yoeo_policies.diagnostics import actor_diagnostics
+    from yoeo_policies.nn.action_value import ActionValueEnsemble
+
+    proposed = torch.tensor([[1.0, 0.5], [-0.995, 0.0]])
+    data = torch.tensor([[0.0, 0.999], [0.0, 0.2]])
+    obs = torch.zeros(2, 3)
+    q = ActionValueEnsemble(3, 2, ensemble_size=2, hidden=(8,))
+    report = actor_diagnostics(lambda states: proposed[: states.shape[0]], q, obs, data)
+    assert report["saturated_fraction"] == pytest.approx(0.5)  # 1.0 and -0.995 of four components
+    assert report["data_saturated_fraction"] == pytest.approx(0.25)
+    assert report["mean_abs_action_minus_data"] == pytest.approx(float((proposed - data).abs().mean()))
+    expected = (q.min_members(obs, proposed) - q.min_members(obs, data)).mean()
+    assert report["mean_min_q_actor_minus_data"] == pytest.approx(float(expected))

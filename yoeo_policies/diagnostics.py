@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -114,6 +115,26 @@ def action_value_diagnostics(
     }
     arrays = {"q_data": q_data, "q_uniform": q_uniform, "mc": mc_returns}
     return metrics, arrays
+
+
+#: An action component at least this close to a bound of [-1, 1] counts as saturated (the actor's tanh output).
+SATURATION_LEVEL = 0.99
+
+
+@torch.no_grad()
+def actor_diagnostics(actor: Callable[[torch.Tensor], torch.Tensor], q: ActionValueEnsemble, obs: torch.Tensor,
+                      actions: torch.Tensor) -> dict[str, float]:
+    """Stage-2 check of the actor on dataset states (actions normalised to [-1, 1]): how many of its action
+    components sit at a bound (a tanh that saturated early passes almost no gradient back), the same for the data's
+    actions, its mean distance to the data's action, and its min-ensemble Q against the data action's."""
+    proposed = actor(obs)
+    return {
+        "states": int(obs.shape[0]),
+        "saturated_fraction": float((proposed.abs() >= SATURATION_LEVEL).float().mean()),
+        "data_saturated_fraction": float((actions.abs() >= SATURATION_LEVEL).float().mean()),
+        "mean_abs_action_minus_data": float((proposed - actions).abs().mean()),
+        "mean_min_q_actor_minus_data": float((q.min_members(obs, proposed) - q.min_members(obs, actions)).mean()),
+    }
 
 
 def plot_value_diagnostics(

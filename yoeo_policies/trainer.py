@@ -688,6 +688,8 @@ class YOEORun(StagedRun):
             raise RuntimeError(f"the run is not done ({self.stage} at step {self.steps_done}); advance it first")
         stage2, arrays = diagnostics.action_value_diagnostics(self.learner.q, self.learner.value, self.diag_obs,
                                                               self.diag_actions, self.diag_mc)
+        stage2["actor"] = diagnostics.actor_diagnostics(self.learner.actor, self.learner.q, self.diag_obs,
+                                                        self.diag_actions)
         self.report["stage2"] = stage2
         out_path = self.out_path
         if out_path is not None:
