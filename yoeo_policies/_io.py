@@ -36,6 +36,19 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
         raise
 
 
+def write_figure_png(fig: Any, path: str | os.PathLike[str], dpi: int = 110) -> Path:
+    """Render a matplotlib figure as PNG, close it, and write it to ``path`` atomically; returns the path."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=dpi)
+    plt.close(fig)
+    atomic_write_bytes(path, buffer.getvalue())
+    return Path(path)
+
+
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     """Atomic text write (UTF-8)."""
     atomic_write_bytes(path, text.encode("utf-8"))

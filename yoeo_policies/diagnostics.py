@@ -13,6 +13,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from ._io import write_figure_png
 from .nn import ActionValueEnsemble, QuantileValueEnsemble
 
 #: Quantile levels used to estimate E[Y(s)] by the midpoint rule.
@@ -173,10 +174,4 @@ def plot_value_diagnostics(
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return write_figure_png(fig, path)

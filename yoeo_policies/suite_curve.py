@@ -13,7 +13,6 @@ two standard errors (over episodes) of the curve's best score, i.e. no later poi
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
@@ -21,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from ._io import atomic_write_bytes, atomic_write_text
+from ._io import atomic_write_text, write_figure_png
 from .checkpoint import CheckpointError, read_config
 from .suite_eval import DATASET_FILE, SuiteEvalError, SuiteRun, read_eval, read_suite, snapshots_of
 
@@ -165,12 +164,7 @@ class SuiteCurves:
         for ax in list(axes.flat)[len(datasets):]:
             ax.axis("off")
         fig.tight_layout()
-        buffer = io.BytesIO()
-        fig.savefig(buffer, format="png", dpi=110)
-        plt.close(fig)
-        path = Path(path)
-        atomic_write_bytes(path, buffer.getvalue())
-        return path
+        return write_figure_png(fig, path)
 
 
 def _compact(n: int | None) -> str:

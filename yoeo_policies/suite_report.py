@@ -11,7 +11,6 @@ the corresponding D4RL dataset (:data:`PAPER_TABLE1`).
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
@@ -21,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from ._io import atomic_write_bytes, atomic_write_text
+from ._io import atomic_write_text, write_figure_png
 from .suite_eval import DATASET_FILE, SUITE_POLICY_KINDS, SuiteEvalError, read_eval, read_suite
 
 
@@ -254,12 +253,7 @@ class SuiteReport:
         ax.set_title("YOEO suite: ours (generated data, mean ± std over seeds) vs paper Table 1")
         ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
         fig.tight_layout()
-        buffer = io.BytesIO()
-        fig.savefig(buffer, format="png", dpi=110)
-        plt.close(fig)
-        path = Path(path)
-        atomic_write_bytes(path, buffer.getvalue())
-        return path
+        return write_figure_png(fig, path)
 
 
 def _compact(n: Any) -> str:

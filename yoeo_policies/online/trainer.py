@@ -38,7 +38,7 @@ import torch
 from safetensors.numpy import save as save_numpy
 from tqdm.auto import tqdm
 
-from .._io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from .._io import atomic_write_bytes, atomic_write_json, atomic_write_text, write_figure_png
 from ..trainer import resolve_device, seed_everything
 from .archive import ARCHIVE_DIR, ReplayArchive, episodes_from_rows, read_rows
 from .envs import TorchVectorEnv, device_stream, make_vector_env, resolve_backend
@@ -645,11 +645,7 @@ def write_curve_png(path: Path, curve: list[dict[str, Any]], evaluations: list[d
     ax.set_title(f"SAC {title}")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
-    return path
+    return write_figure_png(fig, path)
 
 
 # ---- the export that dataset generation reads -----------------------------------------------------------------
