@@ -311,9 +311,9 @@ class BCRun(StagedRun):
         return lambda: learner.update(*sampler.sample(batch))
 
     def _metadata(self, mse: float | None, snapshot_step: int | None = None) -> CheckpointMetadata:
-        training: dict[str, Any] = {"steps": self.config.steps, "bc_seconds": self.timings["bc_seconds"],
-                                    "dataset_mse": mse}
-        if snapshot_step is not None:
+        if snapshot_step is None:
+            training = {"steps": self.config.steps, "bc_seconds": self.timings["bc_seconds"], "dataset_mse": mse}
+        else:
             training = {"steps": snapshot_step, "snapshot": True}
         return CheckpointMetadata(
             env_id=self.env_id, observation_space=self.observation_space, action_space=self.action_space,

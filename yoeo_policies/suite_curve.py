@@ -8,7 +8,8 @@ where each curve stops improving, and draws them.
 "Stops improving" is measured, not guessed: the *plateau step* of a curve is the first step whose score is within
 two standard errors (over episodes) of the curve's best score, i.e. no later point is clearly better.
 
-    yoeo suite-curve runs/suite_hopper runs/suite_walker2d --storage-dtype float16 --out runs/curves
+    yoeo suite-curve runs/suite_hopper runs/suite_walker2d --storage-dtype float16 \
+        --out-json runs/curves.json --out-png runs/curves.png
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -56,8 +57,7 @@ class CurvePoint:
     final: bool
 
     def to_dict(self) -> dict[str, Any]:
-        return {"step": self.step, "score": self.score, "stderr": self.stderr, "mean_return": self.mean_return,
-                "episodes": self.episodes, "backend": self.backend, "final": self.final}
+        return asdict(self)
 
 
 @dataclass
@@ -173,20 +173,23 @@ def _compact(n: int | None) -> str:
     return f"{n / 1e6:g}M" if n >= 1_000_000 and n % 10_000 == 0 else f"{n / 1e3:g}k" if n >= 1000 else str(n)
 
 
-def _point(run: SuiteRun, kind: str, final: bool) -> CurvePoint | None:
+def _point(run: SuiteRun, kind: str, final: bool) -> tuple[CurvePoint | None, Any]:
+    """The run's evaluation of ``kind`` as a curve point (``None`` without a D4RL score) and its options."""
     payload = read_eval(run.eval_path(kind))
-    step = run.last_stage_steps
-    if not payload or step is None:
-        return None
+    if not payload:
+        return None, None
+    options = (payload.get("suite_eval") or {}).get("options")
     summary = payload.get("summary") or {}
     d4rl = (summary.get("scores") or {}).get("d4rl") or {}
-    if d4rl.get("mean") is None:
-        return None
+    step = run.last_stage_steps
+    if d4rl.get("mean") is None or step is None:
+        return None, options
     mean_return = (summary.get("return") or {}).get("mean")
     return CurvePoint(step=step, score=float(d4rl["mean"]),
                       stderr=None if d4rl.get("stderr") is None else float(d4rl["stderr"]),
                       mean_return=None if mean_return is None else float(mean_return),
-                      episodes=int(summary.get("episodes") or 0), backend=payload.get("backend"), final=final)
+                      episodes=int(summary.get("episodes") or 0), backend=payload.get("backend"),
+                      final=final), options
 
 
 def build_curves(out_dirs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
@@ -211,14 +214,13 @@ def build_curves(out_dirs: str | os.PathLike[str] | Sequence[str | os.PathLike[s
                 continue
             snaps = snapshots_of(run)
             for kind in run.policy_kinds:
-                final = _point(run, kind, final=True)
-                options = _options(run, kind)
+                final, options = _point(run, kind, final=True)
                 points = [final] if final else []
                 for snap in snaps:
-                    point = _point(snap, kind, final=False)
+                    point, snap_options = _point(snap, kind, final=False)
                     if point is None:
                         continue
-                    if options is not None and _options(snap, kind) != options:
+                    if options is not None and snap_options != options:
                         notes.append(f"{out.name}/{snap.label} {kind}: evaluated with other options than the "
                                      "final checkpoint, left out")
                         continue
@@ -243,11 +245,6 @@ def _dataset_id(run: SuiteRun) -> str:
     except CheckpointError:
         record = {}
     return str(record.get("id") or run.dataset)
-
-
-def _options(run: SuiteRun, kind: str) -> Any:
-    payload = read_eval(run.eval_path(kind))
-    return None if not payload else (payload.get("suite_eval") or {}).get("options")
 
 
 def write_curves(curves: SuiteCurves, out_json: str | os.PathLike[str] | None = None,

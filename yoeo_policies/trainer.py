@@ -879,9 +879,9 @@ def _metadata(dataset: EpisodeDataset, config: YOEOConfig, observation_space: An
     """The checkpoint metadata of a run (``snapshot_step``: of its snapshot at that stage-2 step)."""
     from .checkpoint import CheckpointMetadata, DatasetRecord
 
-    training: dict[str, Any] = {"stage1_steps": config.value.steps, "stage2_steps": config.action_value.steps,
-                                **timings}
-    if snapshot_step is not None:  # (the timings are the last chunk's, not the snapshot's: left out)
+    if snapshot_step is None:
+        training = {"stage1_steps": config.value.steps, "stage2_steps": config.action_value.steps, **timings}
+    else:  # (the timings are those of the last chunk, not of the snapshot: left out)
         training = {"stage1_steps": config.value.steps, "stage2_steps": snapshot_step, "snapshot": True}
     return CheckpointMetadata(env_id=env_id, observation_space=observation_space, action_space=action_space,
                               adapter=dict(dataset.adapter), dataset=DatasetRecord.from_dataset(dataset),
