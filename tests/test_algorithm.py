@@ -270,3 +270,35 @@ def test_action_value_loss_from_the_table_equals_the_loss_that_runs_y(value_memb
     assert table_metrics.keys() == metrics.keys() and {"q/policy_violation", "q/uniform_violation"} <= metrics.keys()
     for key in metrics:
         torch.testing.assert_close(table_metrics[key], metrics[key], rtol=1e-6, atol=1e-6, msg=key)
+
+
+def _episode(length: int, terminal: bool, offset: float) -> Episode:
+    obs = np.full((length + 1, 2), offset, np.float32)
+    obs[:, 1] = np.arange(length + 1)
+    ends = np.zeros(length, bool)
+    ends[-1] = True
+    return Episode(obs, np.zeros((length, 1), np.float32), np.ones(length, np.float32), ends & terminal,
+                   ends & (not terminal))
+
+
+def test_diagnostics_compare_with_monte_carlo_returns_that_no_truncation_cut():
+    """gamma = 0.99: H = 459 steps, so of a 1000-step truncated episode the first 542 states count as uncut (at least
+    459 rewards remain), every state of a terminal episode does; states are drawn from those when there are
+    enough, and from all otherwise."""
+    from yoeo_policies.diagnostics import diagnostic_rows, select_states, uncut_mc_returns
+
+    truncated = np.array([True, True, True, False])
+    assert uncut_mc_returns(truncated, np.array([459, 458, 1, 1]), 0.99).tolist() == [True, False, False, True]
+    assert uncut_mc_returns(truncated, np.array([10**6, 10**6, 10**6, 1]), 1.0).tolist() == [False, False, False, True]
+
+    data = EpisodeDataset([_episode(1000, terminal=False, offset=0.0), _episode(50, terminal=True, offset=1.0)],
+                          dataset_id="truncated-and-terminal")
+    sampler = NStepSampler(data, n=10, gamma=0.99)
+    rows, summary = diagnostic_rows(sampler, 400, gamma=0.99, seed=0)
+    timestep, episode = sampler.timestep.numpy()[rows], sampler.episode_index.numpy()[rows]
+    assert rows.size == 400 and summary["cut_states_in_selection"] == 0.0
+    assert timestep[episode == 0].max() <= 1000 - 459
+    assert summary["uncut_states_in_dataset"] == pytest.approx((542 + 50) / 1050)
+    everything, summary = diagnostic_rows(sampler, 1000, gamma=0.99, seed=0)
+    assert everything.size == 1000 and summary["cut_states_in_selection"] > 0, "too few uncut states: all rows"
+    assert select_states(10, 3, eligible=np.arange(10) < 5).max() < 5

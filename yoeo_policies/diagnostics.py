@@ -6,9 +6,10 @@ directly against the discounted Monte-Carlo returns observed in the data.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -48,12 +49,45 @@ class ValueAgreement:
         return asdict(self)
 
 
-def select_states(num_available: int, num_states: int, seed: int = 0) -> np.ndarray:
-    """A fixed random subset of dataset rows for the diagnostics."""
+#: A Monte-Carlo return counts as uncut when the discount weight of what a truncation cut off is at most this.
+MC_CUT_TOLERANCE = 0.01
+
+
+def select_states(num_available: int, num_states: int, seed: int = 0,
+                  eligible: np.ndarray | None = None) -> np.ndarray:
+    """A fixed random subset of dataset rows for the diagnostics, drawn from the ``eligible`` rows (a boolean mask;
+    default all) when there are at least ``num_states`` of them, else from all rows."""
     rng = np.random.default_rng(seed)
-    if num_states >= num_available:
-        return np.arange(num_available)
-    return np.sort(rng.choice(num_available, size=num_states, replace=False))
+    pool = np.arange(num_available)
+    if eligible is not None and int(eligible.sum()) >= min(num_states, num_available):
+        pool = pool[eligible]
+    if num_states >= pool.size:
+        return pool
+    return np.sort(rng.choice(pool, size=num_states, replace=False))
+
+
+def uncut_mc_returns(truncated: np.ndarray, steps_to_end: np.ndarray, gamma: float,
+                     tolerance: float = MC_CUT_TOLERANCE) -> np.ndarray:
+    """Which states' Monte-Carlo returns are (nearly) the discounted return of the behaviour policy: their episode
+    ended in a terminal, or at least ``H`` steps remain before its truncation, with ``gamma^H <= tolerance``. Near a
+    timeout the observed return is cut short, while Y and Q estimate the return that goes on (every HalfCheetah
+    episode is truncated at 1000 steps), so comparing them there measures the truncation, not the estimate."""
+    horizon = math.inf if gamma >= 1.0 else math.ceil(math.log(tolerance) / math.log(gamma))
+    return ~truncated | (steps_to_end >= horizon)
+
+
+def diagnostic_rows(sampler: Any, num_states: int, gamma: float, seed: int = 0) -> tuple[np.ndarray, dict[str, Any]]:
+    """The start states of an ``NStepSampler`` the diagnostics compare with Monte-Carlo returns, preferring those
+    whose return is uncut (:func:`uncut_mc_returns`), and a summary of the choice for the report."""
+    episode = sampler.episode_index.cpu().numpy()
+    steps_to_end = np.bincount(episode)[episode] - sampler.timestep.cpu().numpy()
+    uncut = uncut_mc_returns(sampler.mc_truncated.cpu().numpy(), steps_to_end, gamma)
+    rows = select_states(sampler.num_states, num_states, seed=seed, eligible=uncut)
+    return rows, {
+        "uncut_rule": f"terminal episode, or at least H steps before a truncation with gamma^H <= {MC_CUT_TOLERANCE}",
+        "uncut_states_in_dataset": float(uncut.mean()),
+        "cut_states_in_selection": float((~uncut[rows]).mean()),
+    }
 
 
 @torch.no_grad()

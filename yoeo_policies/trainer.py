@@ -644,7 +644,8 @@ class YOEORun(StagedRun):
             self.learner.compile_losses()
         self.log = MetricsLog(out_path)
         self.report: dict[str, Any] = {}
-        rows = diagnostics.select_states(sampler.num_states, config.diagnostics_states, seed=config.seed)
+        rows, self.report["mc_returns"] = diagnostics.diagnostic_rows(sampler, config.diagnostics_states, config.gamma,
+                                                                      seed=config.seed)
         rows_t = torch.as_tensor(rows, device=device)
         self.diag_obs, self.diag_actions = sampler.states[rows_t], sampler.actions[rows_t]
         self.diag_mc = sampler.mc_returns[rows_t].cpu().numpy()
