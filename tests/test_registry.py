@@ -673,30 +673,30 @@ def test_prune_refuses_bad_input_and_read_only_registries(checkpoint: Path, isol
     assert registry.revisions("yoeo/p") == ["r1", "r2"]
 
 
-def test_config_differences_name_what_a_run_changed_from_the_defaults() -> None:
+def test_differences_from_defaults_name_what_a_run_changed_from_the_defaults() -> None:
     import dataclasses
 
     from yoeo_policies.bc import BCConfig
     from yoeo_policies.config import YOEOConfig
-    from yoeo_policies.registry.model_card import config_differences, configuration_line
+    from yoeo_policies.registry.model_card import configuration_line, differences_from_defaults
 
     def yoeo(dataset_id: str, config: YOEOConfig) -> dict:
         return {"algorithm": "yoeo", "dataset": {"id": dataset_id}, "yoeo_config": dataclasses.asdict(config)}
 
     medium_expert = "yoeo-gen/hopper/medium-expert-v0"
-    assert config_differences(yoeo(medium_expert, YOEOConfig.for_dataset(medium_expert))) == []
+    assert differences_from_defaults(yoeo(medium_expert, YOEOConfig.for_dataset(medium_expert))) == []
     line = configuration_line(yoeo(medium_expert, YOEOConfig.for_dataset(medium_expert)))
     assert line == "- configuration: the paper's defaults for its dataset"
     # lambda = 0.1 is the paper's value for a medium dataset, not for medium-expert
-    assert config_differences(yoeo(medium_expert, YOEOConfig())) == [("action_value.regularizer_weight", 0.1)]
+    assert differences_from_defaults(yoeo(medium_expert, YOEOConfig())) == [("action_value.regularizer_weight", 0.1)]
     changed = YOEOConfig(capture="none", seed=3, compile_losses=False)
     changed.action_value.regularizer_weight = 1.0
     changed.value.steps = 50_000
-    assert config_differences(yoeo("yoeo-gen/hopper/expert-v0", changed)) == [
+    assert differences_from_defaults(yoeo("yoeo-gen/hopper/expert-v0", changed)) == [
         ("value.steps", 50_000), ("action_value.regularizer_weight", 1.0)]
     line = configuration_line({"algorithm": "bc", "bc_config": dataclasses.asdict(BCConfig(steps=5, seed=2))})
     assert line == "- configuration, where it differs from BC's defaults: `steps` 5"
-    assert config_differences({"algorithm": "yoeo"}) is None
+    assert differences_from_defaults({"algorithm": "yoeo"}) is None
 
 
 def test_published_card_lists_the_configuration(checkpoint: Path, isolated: Path) -> None:

@@ -23,7 +23,7 @@ from typing import Any, Sequence
 
 from ._io import atomic_write_text, write_figure_png
 from .checkpoint import CheckpointError, read_config
-from .suite_eval import DATASET_FILE, SuiteEvalError, SuiteRun, read_eval, read_suite, snapshots_of
+from .suite_eval import DATASET_FILE, SuiteEvalError, SuiteRun, read_eval, read_suite, snapshots_of, suite_dirs
 
 CURVE_FORMAT = "yoeo-suite-curve"
 CURVE_VERSION = 1
@@ -173,15 +173,15 @@ def _compact(n: int | None) -> str:
     return f"{n / 1e6:g}M" if n >= 1_000_000 and n % 10_000 == 0 else f"{n / 1e3:g}k" if n >= 1000 else str(n)
 
 
-def _point(run: SuiteRun, kind: str, final: bool) -> tuple[CurvePoint | None, Any]:
-    """The run's evaluation of ``kind`` as a curve point (``None`` without a D4RL score) and its options."""
+def _point(run: SuiteRun, kind: str, step: int | None, final: bool) -> tuple[CurvePoint | None, Any]:
+    """The run's evaluation of ``kind`` at ``step`` as a curve point (``None`` without a D4RL score or a step)
+    and its options."""
     payload = read_eval(run.eval_path(kind))
     if not payload:
         return None, None
     options = (payload.get("suite_eval") or {}).get("options")
     summary = payload.get("summary") or {}
     d4rl = (summary.get("scores") or {}).get("d4rl") or {}
-    step = run.last_stage_steps
     if d4rl.get("mean") is None or step is None:
         return None, options
     mean_return = (summary.get("return") or {}).get("mean")
@@ -204,20 +204,21 @@ def build_curves(out_dirs: str | os.PathLike[str] | Sequence[str | os.PathLike[s
     Raises:
         SuiteEvalError: a directory that is not a suite.
     """
-    dirs = [out_dirs] if isinstance(out_dirs, (str, os.PathLike)) else list(out_dirs)
     curves: list[Curve] = []
     notes: list[str] = []
-    for out in map(Path, dirs):
+    for out in suite_dirs(out_dirs):
         for run in read_suite(out, storage_dtype):
             if not run.finished:
                 notes.append(f"{out.name}/{run.name}: not finished, left out")
                 continue
-            snaps = snapshots_of(run)
+            snaps = [(snap, snap.last_stage_steps) for snap in snapshots_of(run)]
+            final_step, dataset_id = run.last_stage_steps, _dataset_id(run)
+            score = (read_eval(run.eval_dir / DATASET_FILE) or {}).get("score")
             for kind in run.policy_kinds:
-                final, options = _point(run, kind, final=True)
+                final, options = _point(run, kind, final_step, final=True)
                 points = [final] if final else []
-                for snap in snaps:
-                    point, snap_options = _point(snap, kind, final=False)
+                for snap, step in snaps:
+                    point, snap_options = _point(snap, kind, step, final=False)
                     if point is None:
                         continue
                     if options is not None and snap_options != options:
@@ -227,9 +228,7 @@ def build_curves(out_dirs: str | os.PathLike[str] | Sequence[str | os.PathLike[s
                     points.append(point)
                 if not points:
                     continue
-                info = read_eval(run.eval_dir / DATASET_FILE) or {}
-                score = info.get("score")
-                curves.append(Curve(out.name, run.name, run.algorithm, kind, _dataset_id(run), run.seed,
+                curves.append(Curve(out.name, run.name, run.algorithm, kind, dataset_id, run.seed,
                                     _STAGE[run.algorithm], sorted(points, key=lambda p: (p.step, p.final)),
                                     None if score is None else float(score)))
                 if len(points) == 1 and snaps:

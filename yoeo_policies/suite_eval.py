@@ -210,6 +210,11 @@ def read_suite(out_dir: str | os.PathLike[str], storage_dtype: str = "float32") 
     return runs
 
 
+def suite_dirs(out_dirs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]) -> list[Path]:
+    """One suite directory or several, as a list of paths."""
+    return [Path(out_dirs)] if isinstance(out_dirs, (str, os.PathLike)) else [Path(d) for d in out_dirs]
+
+
 def snapshots_of(run: SuiteRun) -> list[SuiteRun]:
     """The policy snapshots a run wrote during training (``snapshot_interval``), in step order."""
     root = run.run_dir / SNAPSHOT_DIR
@@ -678,4 +683,4 @@ def _write_dataset_info(run: SuiteRun, config: Mapping[str, Any], dataset_for: C
 
 __all__ = ["DATASET_FILE", "EVAL_DIR", "SNAPSHOT_EVAL_DIR", "EvalOptions", "PolicyOutcome", "SUITE_POLICY_KINDS", "SuiteEvalError",
            "SuiteEvalResult", "SuiteRun", "dataset_score", "evaluate_suite", "is_current", "read_eval",
-           "read_suite", "select_runs", "snapshots_of"]
+           "read_suite", "select_runs", "snapshots_of", "suite_dirs"]

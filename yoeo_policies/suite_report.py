@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from ._io import atomic_write_text, write_figure_png
-from .suite_eval import DATASET_FILE, SUITE_POLICY_KINDS, SuiteEvalError, read_eval, read_suite
+from .suite_eval import DATASET_FILE, SUITE_POLICY_KINDS, SuiteEvalError, read_eval, read_suite, suite_dirs
 
 
 @dataclass(frozen=True)
@@ -310,7 +310,7 @@ def build_report(out_dir: str | os.PathLike[str] | Sequence[str | os.PathLike[st
     Raises:
         SuiteEvalError: not a suite directory, or an unknown storage dtype.
     """
-    dirs = [Path(out_dir)] if isinstance(out_dir, (str, os.PathLike)) else [Path(d) for d in out_dir]
+    dirs = suite_dirs(out_dir)
     if not dirs:
         raise SuiteEvalError("no suite directory given")
     out = dirs[0]

@@ -9,6 +9,7 @@ run with an output directory writes a resume point (``OUT/resume/``, see :mod:`y
 from __future__ import annotations
 
 import contextlib
+import functools
 import csv
 import io
 import json
@@ -624,7 +625,7 @@ class YOEORun(StagedRun):
         self.identity = {}
         tensors = None
         if out_path is not None:
-            self.identity = {"dataset_sha256": dataset.sha256(), "env_id": self.env_id,
+            self.identity = {"dataset_sha256": self.dataset_record.sha256, "env_id": self.env_id,
                              "action_low": low.tolist(), "action_high": high.tolist()}
             if saved is not None:
                 tensors = self._check(saved, config.to_dict())
@@ -656,12 +657,31 @@ class YOEORun(StagedRun):
         with cuda_matmul_tf32(self.config.tf32):
             return training_step(self.learner, self.sampler, self.config.batch_size, stage)
 
+    @functools.cached_property
+    def dataset_record(self) -> Any:
+        """The training data's ``DatasetRecord`` (its sha256 hashes every transition: computed once)."""
+        from .checkpoint import DatasetRecord
+
+        return DatasetRecord.from_dataset(self.dataset)
+
+    def _checkpoint_metadata(self, snapshot_step: int | None = None) -> Any:
+        """The checkpoint metadata of the run (``snapshot_step``: of its snapshot at that stage-2 step)."""
+        from .checkpoint import CheckpointMetadata
+
+        config = self.config
+        if snapshot_step is None:
+            training = {"stage1_steps": config.value.steps, "stage2_steps": config.action_value.steps, **self.timings}
+        else:  # (the timings are those of the last chunk, not of the snapshot: left out)
+            training = {"stage1_steps": config.value.steps, "stage2_steps": snapshot_step, "snapshot": True}
+        return CheckpointMetadata(env_id=self.env_id, observation_space=self.observation_space,
+                                  action_space=self.action_space, adapter=dict(self.dataset.adapter),
+                                  dataset=self.dataset_record, training=training)
+
     def _save_snapshot(self, path: Path, step: int) -> None:
         from .checkpoint import SLIM_MODULES, save_checkpoint
 
-        save_checkpoint(path, self.learner, _metadata(self.dataset, self.config, self.observation_space,
-                                                      self.action_space, self.timings, self.env_id, step),
-                        modules=SLIM_MODULES, storage_dtype=SNAPSHOT_STORAGE_DTYPE)
+        save_checkpoint(path, self.learner, self._checkpoint_metadata(step), modules=SLIM_MODULES,
+                        storage_dtype=SNAPSHOT_STORAGE_DTYPE)
 
     def _end_stage(self, stage: str) -> None:
         if stage == "stage1":
@@ -699,8 +719,9 @@ class YOEORun(StagedRun):
                 out_path / "diagnostics.png", self.diag_mc, expectation, arrays["q_data"], arrays["q_uniform"],
                 title=f"YOEO diagnostics: {self.dataset.dataset_id}")
             atomic_write_json(out_path / "diagnostics.json", _finite(self.report))
-            _save(out_path, self.learner, self.dataset, self.config, self.observation_space, self.action_space,
-                  self.timings, self.env_id)
+            from .checkpoint import save_checkpoint
+
+            save_checkpoint(out_path / "checkpoint", self.learner, self._checkpoint_metadata())
             self._mark_finished()
         return self._result(STOP_COMPLETE, None)
 
@@ -873,25 +894,3 @@ def _finite(obj: Any) -> Any:
     if isinstance(obj, list):
         return [_finite(v) for v in obj]
     return obj
-
-
-def _metadata(dataset: EpisodeDataset, config: YOEOConfig, observation_space: Any, action_space: Any,
-              timings: dict[str, float], env_id: str | None, snapshot_step: int | None = None) -> Any:
-    """The checkpoint metadata of a run (``snapshot_step``: of its snapshot at that stage-2 step)."""
-    from .checkpoint import CheckpointMetadata, DatasetRecord
-
-    if snapshot_step is None:
-        training = {"stage1_steps": config.value.steps, "stage2_steps": config.action_value.steps, **timings}
-    else:  # (the timings are those of the last chunk, not of the snapshot: left out)
-        training = {"stage1_steps": config.value.steps, "stage2_steps": snapshot_step, "snapshot": True}
-    return CheckpointMetadata(env_id=env_id, observation_space=observation_space, action_space=action_space,
-                              adapter=dict(dataset.adapter), dataset=DatasetRecord.from_dataset(dataset),
-                              training=training)
-
-
-def _save(out_path: Path, learner: YOEOLearner, dataset: EpisodeDataset, config: YOEOConfig,
-          observation_space: Any, action_space: Any, timings: dict[str, float], env_id: str | None) -> None:
-    from .checkpoint import save_checkpoint
-
-    save_checkpoint(out_path / "checkpoint", learner,
-                    _metadata(dataset, config, observation_space, action_space, timings, env_id))

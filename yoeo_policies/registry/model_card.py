@@ -348,7 +348,7 @@ _EXECUTION_FIELDS = frozenset({"capture", "compile_losses", "diagnostics_states"
                                "snapshot_interval", "tf32", "weight_grad_splits"})
 
 
-def config_differences(checkpoint_config: Mapping[str, Any]) -> list[tuple[str, Any]] | None:
+def differences_from_defaults(checkpoint_config: Mapping[str, Any]) -> list[tuple[str, Any]] | None:
     """``(field, value)`` for every hyperparameter of a checkpoint's training config that differs from the
     defaults (for YOEO the paper's for its dataset, ``YOEOConfig.for_dataset``; BCConfig's for BC), execution
     settings such as ``capture`` or ``seed`` aside, in field order. ``None`` when the checkpoint records no
@@ -370,7 +370,7 @@ def config_differences(checkpoint_config: Mapping[str, Any]) -> list[tuple[str, 
 
 def configuration_line(checkpoint_config: Mapping[str, Any]) -> str | None:
     """The model card's Provenance line naming the hyperparameters that differ from the defaults."""
-    differences = config_differences(checkpoint_config)
+    differences = differences_from_defaults(checkpoint_config)
     if differences is None:
         return None
     defaults = ("BC's defaults" if checkpoint_config.get("algorithm") == "bc"
