@@ -88,9 +88,15 @@ def shipped_policies(task, device: str) -> list:
 
 def make_policies(kind: str, task, k: int, device: str = "cpu") -> tuple[dict, str]:
     """``k`` policies for ``task`` and what they are: ``linear``, ``sac`` (the SAC behaviour actors of the
-    locomotion tasks), or ``trained`` (``sac`` for locomotion, the shipped registry's YOEO actors and BC policies
-    where it has some for the task, in turn, else ``linear``). Shipped policies are loaded on ``device`` (the
-    others move to the observations' device on their first call)."""
+    locomotion tasks), ``trained`` (``sac`` for locomotion, the shipped registry's YOEO actors and BC policies
+    where it has some for the task, in turn, else ``linear``) or ``shipped`` (the shipped registry's YOEO actors
+    and BC policies for every task). Shipped policies are loaded on ``device`` (the others move to the
+    observations' device on their first call)."""
+    if kind == "shipped":
+        shipped = shipped_policies(task, device)
+        if not shipped:
+            raise SystemExit(f"the shipped registry has no actor or BC policy for {task.env_id}")
+        return {f"p{j}": shipped[j % len(shipped)] for j in range(k)}, f"shipped ({len(shipped)})"
     if kind == "trained":
         if task.env_id in LOCOMOTION:
             kind = "sac"
@@ -115,10 +121,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--backends", nargs="+", default=["warp", "gymnasium"], choices=["warp", "gymnasium"])
     parser.add_argument("--device", default=None, help="Warp device (default: CUDA if available, else cpu)")
     parser.add_argument("--num-envs", type=int, default=None, help="gymnasium sub-envs (default: CPU cores)")
-    parser.add_argument("--policies", default="linear", choices=["linear", "sac", "trained"],
-                        help="random linear policies; the shipped SAC behaviour actors (locomotion only); or trained "
+    parser.add_argument("--policies", default="linear", choices=["linear", "sac", "trained", "shipped"],
+                        help="random linear policies; the shipped SAC behaviour actors (locomotion only); trained "
                              "ones for every task (SAC actors for locomotion, the shipped registry's YOEO actors and "
-                             "BC policies for door and kitchen, linear where there are none)")
+                             "BC policies for door and kitchen, linear where there are none); or the shipped "
+                             "registry's YOEO actors and BC policies for every task (they stack into one call)")
+    parser.add_argument("--stack", nargs="+", default=["on"], choices=["on", "off"],
+                        help="warp rows with stackable policies (actor and BC networks of one shape) acting in one "
+                             "batched call per step (on, evaluate()'s default) and/or one call per policy (off)")
     parser.add_argument("--step-graph", nargs="+", default=["auto"], choices=["auto", "off"],
                         help="warp rows with the env step captured as one CUDA graph (auto) and/or eager (off)")
     parser.add_argument("--fuse", nargs="+", default=["off"], choices=["off", "on"],
@@ -137,18 +147,23 @@ def main(argv: list[str] | None = None) -> None:
     for name in args.tasks:
         task = get_task(name)
         if "warp" in args.backends:
-            variants = [(m, f, r) for f in args.fuse for m in args.step_graph for r in args.rollout_graph]
-            for mode, fuse, loop in variants:
+            variants = [(m, f, r, st) for f in args.fuse for m in args.step_graph for r in args.rollout_graph
+                        for st in args.stack]
+            for mode, fuse, loop, stack in variants:
                 for k in args.packed:
                     policies, source = make_policies(args.policies, task, k, torch_device)
                     options = {"device": args.device, "progress": False, "fuse_ops": fuse == "on",
-                               "step_graph": None if mode == "auto" else False, "rollout_graph": loop == "on"}
+                               "step_graph": None if mode == "auto" else False, "rollout_graph": loop == "on",
+                               "stack_policies": stack == "on"}
                     results = evaluate_many(policies, task, episodes=args.episodes, backend="warp",
                                             max_episode_steps=args.max_steps, **options)
                     config = results[0].config
                     graphs = ("rollout graph" if config.get("rollout_graph")
                               else "step graph" if config.get("step_graph") else "")
-                    label = f"warp ({', '.join(x for x in (results[0].device, graphs, 'fused' * (fuse == 'on')) if x)})"
+                    calls = config.get("policy_calls_per_step", k)
+                    stacked = f"{calls} policy call{'s' * (calls != 1)}" if calls != k else ""
+                    label = "warp ({})".format(", ".join(
+                        x for x in (results[0].device, graphs, "fused" * (fuse == "on"), stacked) if x))
                     row = _row(task.env_id, label, k, results)
                     row["policy_source"] = source
                     row["capture_errors"] = {key: config[key] for key in ("step_graph_error", "rollout_graph_error")

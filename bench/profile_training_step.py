@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import time
 from collections import defaultdict
 from collections.abc import Iterator
 
@@ -67,8 +68,9 @@ def main() -> None:
     parser.add_argument("--act-dim", type=int, default=3)
     parser.add_argument("--tf32", nargs="+", default=["off", "on"], choices=["off", "on"])
     parser.add_argument("--no-compile", action="store_true", help="profile the uncompiled losses")
-    parser.add_argument("--autotune", nargs="+", default=["off"], choices=["off", "on"],
-                        help="compile the losses with Inductor's matmul autotuning off and/or on")
+    parser.add_argument("--autotune", nargs="+", default=["off"], choices=["off", "gemm", "full"],
+                        help="compile the losses without Inductor's autotuning, with its matmul autotuning (Triton "
+                             "templates with fused epilogues), and/or with every kernel tuned (max_autotune)")
     parser.add_argument("--blas", nargs="+", default=["default"], choices=["default", "cublas", "cublaslt"],
                         help="torch's preferred BLAS library for the matmuls (torch.backends.cuda.preferred_blas_library)")
     parser.add_argument("--weight-grad-splits", type=int, nargs="+", default=[1],
@@ -89,13 +91,22 @@ def main() -> None:
             learner = YOEOLearner(args.obs_dim, args.act_dim, YOEOConfig(weight_grad_splits=splits)).to(device)
             learner.make_optimizers(capturable=True)
             if not args.no_compile:
-                learner.compile_losses(autotune=autotune == "on")
+                learner.compile_losses(autotune=autotune)
             for stage_name, stage in (("stage1", "stage 1"), ("stage2", "stage 2")):
+                began = time.perf_counter()
                 step = CapturedStep(training_step(learner, sampler, 100, stage_name), capture=True)
+                step()
+                torch.cuda.synchronize()
+                compile_s = time.perf_counter() - began
                 wall_ms = timed(step, args.timed_steps, device)
                 kernels, kernel_us, by_name = kernel_table(step, args.steps)
                 rows.append({"tf32": precision, "autotune": autotune, "blas": blas, "splits": splits, "stage": stage, "wall_ms": wall_ms, "kernels": kernels,
-                             "kernel_us": kernel_us, "kernels_by_name": by_name})
+                             "kernel_us": kernel_us, "compile_s": compile_s, "kernels_by_name": by_name})
+                print(f"{stage}, TF32 {precision}, autotune {autotune}: {wall_ms:.3f} ms/step, {kernels} kernels, "
+                      f"compiled and captured in {compile_s:.0f} s", flush=True)
+                if args.json:  # after every row, so that a run cut short keeps what it measured
+                    with open(args.json, "w") as handle:
+                        json.dump({"device": torch.cuda.get_device_name(device), "rows": rows}, handle, indent=2)
     print(f"\nYOEO step profile, {torch.cuda.get_device_name(device)}, torch {torch.__version__}, "
           f"compiled losses: {not args.no_compile}, CUDA graph\n")
     print("| stage | TF32 | autotuned | BLAS | weight-grad splits | wall ms/step | kernels/step | kernel time us/step | "

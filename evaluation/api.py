@@ -146,6 +146,7 @@ def evaluate_many(
     step_graph: bool | None = None,
     fuse_ops: bool = False,
     rollout_graph: bool | None = None,
+    stack_policies: bool = True,
     warp_sizes: WarpSizes | None = None,
     on_progress: Callable[[list[int]], None] | None = None,
 ) -> list[EvaluationResult]:
@@ -188,6 +189,10 @@ def evaluate_many(
             yoeo-policies' do, you vouch that it makes no host reads); falls back to eager, with the reason in the
             result's config. Default ``None``: recorded when every policy declares ``cuda_graph_safe``
             (:data:`evaluation.warp_backend.RECORD_DECLARED_BY_DEFAULT`); ``False``: never.
+        stack_policies: warp backend: policies that declare they stack (yoeo-policies' actor and BC policies
+            of one network shape, next to each other in ``policies``) act in one batched call per step instead
+            of one call each; the result's config counts the calls (``policy_calls_per_step``). ``False``: one
+            call per policy.
         warp_sizes: warp backend: contact/constraint buffer sizes (default: the task's).
         on_progress: called after every env step with the number of finished episodes of each
             policy (a list, in order); an exception it raises stops the evaluation and propagates
@@ -232,6 +237,7 @@ def evaluate_many(
         records, timing, config = run_warp(
             task, adapters, episodes, seed, device=device, max_episode_steps=max_episode_steps,
             graph=graph, step_graph=step_graph, fuse_ops=fuse_ops, rollout_graph=rollout_graph, sizes=warp_sizes,
+            stack=stack_policies,
             references=horizon_refs,
             progress=progress,
             on_progress=on_progress,

@@ -256,6 +256,43 @@ class PolicyAdapter:
         return out if np.issubdtype(out.dtype, np.floating) else out.astype(np.float32)
 
 
+@dataclass(frozen=True)
+class PolicyGroup:
+    """Consecutive packed policies ``first .. first + count - 1`` that one call acts for: their worlds' rows one
+    block after another (``count == 1``: the policy itself)."""
+
+    first: int
+    count: int
+    adapter: PolicyAdapter
+
+
+def stack_policies(adapters: Sequence[PolicyAdapter], stack: bool = True) -> list[PolicyGroup]:
+    """The packed policies as groups that act in one call each.
+
+    A policy may declare that it evaluates together with others as one batched pass: a ``stack_key`` attribute
+    (hashable; ``None``: it does not) and ``stack(policies)``, which returns one policy acting on the policies'
+    blocks of observations one after another (yoeo-policies' actor and BC policies of one network shape do).
+    Each run of consecutive policies with equal, non-``None`` keys becomes one group; with ``stack=False`` every
+    policy is its own group.
+    """
+    groups: list[PolicyGroup] = []
+    k = 0
+    while k < len(adapters):
+        key = getattr(adapters[k].policy, "stack_key", None) if stack else None
+        end = k + 1
+        if key is not None:
+            while end < len(adapters) and getattr(adapters[end].policy, "stack_key", None) == key:
+                end += 1
+        if end - k == 1:
+            groups.append(PolicyGroup(k, 1, adapters[k]))
+        else:
+            members = adapters[k:end]
+            stacked = members[0].policy.stack([a.policy for a in members])
+            groups.append(PolicyGroup(k, end - k, PolicyAdapter(stacked, "+".join(a.name for a in members))))
+        k = end
+    return groups
+
+
 def _accepts_keyword(fn: Callable[..., Any], name: str) -> bool:
     """Whether ``fn`` takes the keyword argument ``name``."""
     try:

@@ -10,7 +10,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from evaluation.policy import PolicyAdapter, check_action_shape, map_observation, nonfinite_action_error
+from evaluation.policy import (PolicyAdapter, check_action_shape, map_observation, nonfinite_action_error,
+                               stack_policies)
 from evaluation.reference import ReferenceScore
 from evaluation.results import EpisodeRecord
 from evaluation.tasks.base import Task, WarpSizes
@@ -43,6 +44,10 @@ class WarpRollout:
     no host-side state). ``None`` (default) records it when every policy declares itself capturable
     (:data:`RECORD_DECLARED_BY_DEFAULT`); ``False`` never records. A loop step that cannot be recorded runs
     eagerly and :attr:`rollout_graph_error` says why.
+
+    ``stack``: consecutive policies that declare they stack (``stack_key``, ``stack``; yoeo-policies' actor and BC
+    policies of one network shape) act in one batched call for all their worlds instead of one call each
+    (:func:`evaluation.policy.stack_policies`; :attr:`groups`). ``False``: one call per policy.
     """
 
     def __init__(
@@ -58,10 +63,13 @@ class WarpRollout:
         step_graph: bool | None = None,
         fuse_ops: bool = False,
         rollout_graph: bool | None = None,
+        stack: bool = True,
     ) -> None:
         self.task = task
         self.policies = list(policies)
         self.episodes = int(episodes)
+        self.groups = stack_policies(self.policies, stack)
+        """The calls of one loop step: each acts for one or more consecutive policies."""
         self.references = [ref for ref in references if ref.episode_steps]
         self.env = WarpBatchEnv(task, len(self.policies) * self.episodes, device=device, graph=graph,
                                 sizes=sizes, max_episode_steps=max_episode_steps, step_graph=step_graph,
@@ -76,7 +84,7 @@ class WarpRollout:
         if rollout_graph and not cuda_step:
             raise ValueError("rollout_graph=True needs a CUDA device, a captured physics graph and step_graph "
                              "not False")
-        declared = all(p.graph_safe_on(self.env.device) for p in self.policies)
+        declared = all(g.adapter.graph_safe_on(self.env.device) for g in self.groups)
         self._want_rollout_graph = cuda_step and (
             rollout_graph is True or (rollout_graph is None and declared and RECORD_DECLARED_BY_DEFAULT))
         self._actions = torch.zeros(self.env.nworld, task.act_dim, dtype=torch.float32, device=self.env.device)
@@ -210,11 +218,12 @@ class WarpRollout:
     def _loop_step(self, obs: torch.Tensor, obs_dict: dict | None):  # -> StepOutput
         """Every policy's actions for its worlds, the action screen, one env step and its bookkeeping."""
         env, task, n = self.env, self.task, self.episodes
-        for k, policy in enumerate(self.policies):
-            rows = slice(k * n, (k + 1) * n)
+        for group in self.groups:
+            policy = group.adapter
+            rows = slice(group.first * n, (group.first + group.count) * n)
             chunk = policy.act_torch(map_observation(obs_dict, lambda x, rows=rows: x[rows]) if policy.reads_dict
                                      else obs[rows])
-            check_action_shape(chunk, n, task.act_dim, policy.name, task)
+            check_action_shape(chunk, group.count * n, task.act_dim, policy.name, task)
             self._actions[rows] = chunk
         active = self._screen(self._actions)
         out = env.step(self._actions, active)
@@ -330,11 +339,12 @@ def run_warp(
     fuse_ops: bool = False,
     on_progress: Callable[[list[int]], None] | None = None,
     rollout_graph: bool | None = None,
+    stack: bool = True,
 ) -> tuple[list[list[EpisodeRecord]], dict[str, float], dict[str, object]]:
     """Evaluate the policies on one Warp batch: (records per policy, timing, config)."""
     rollout = WarpRollout(task, policies, episodes, device=device, max_episode_steps=max_episode_steps,
                           graph=graph, sizes=sizes, references=references, step_graph=step_graph,
-                          fuse_ops=fuse_ops, rollout_graph=rollout_graph)
+                          fuse_ops=fuse_ops, rollout_graph=rollout_graph, stack=stack)
     rollout.compile_fused_ops(seed)
     start = time.perf_counter()
     rollout.reset(seed)
@@ -345,6 +355,7 @@ def run_warp(
     config = {"worlds": env.nworld, "graph": env.uses_graph, "step_graph": env.uses_step_graph,
               "step_graph_error": env.step_graph_error, "rollout_graph": rollout.uses_rollout_graph,
               "rollout_graph_error": rollout.rollout_graph_error, "fuse_ops": env.fuses_ops,
+              "policy_calls_per_step": len(rollout.groups),
               "frame_skip": env.frame_skip,
               "nconmax": env.sizes.nconmax, "njmax": env.sizes.njmax}
     return records, timing, config

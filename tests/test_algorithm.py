@@ -162,6 +162,12 @@ def test_config_rejects_unknown_and_inconsistent_fields():
 
 
 @pytest.mark.slow
+def test_compile_losses_refuses_an_unknown_autotune_mode():
+    learner = YOEOLearner(2, 1, YOEOConfig())
+    with pytest.raises(ValueError, match="'off', 'gemm' or 'full'"):
+        learner.compile_losses(autotune="on")
+
+
 def test_compiled_losses_give_the_eager_updates():
     """``compile_losses`` (losses, optimiser steps and EMA) fuses kernels but must not change a single update."""
     from yoeo_policies.data import contextual_bandit_dataset

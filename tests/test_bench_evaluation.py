@@ -47,3 +47,19 @@ def test_physics_is_timed_once_per_batch_step_and_the_env_is_left_as_it_was() ->
     assert len(spans) == policy.calls - 1 == -(-batch_steps // _SYNC_EVERY) * _SYNC_EVERY
     assert all(ms > 0 for ms in spans)
     assert WarpBatchEnv._physics is launch_physics
+
+
+def test_shipped_policies_stack_into_one_call_per_step(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    import json
+
+    bench = load_bench()
+    out = tmp_path / "rows.json"
+    bench.main(["--policies", "shipped", "--tasks", "hopper", "--episodes", "2", "--max-steps", "10", "--packed", "3",
+                "--backends", "warp", "--device", "cpu", "--stack", "on", "off", "--physics-steps", "2",
+                "--json", str(out)])
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["policies"] for r in rows] == [3, 3]
+    assert "1 policy call" in rows[0]["backend"] and "policy call" not in rows[1]["backend"]
+    assert rows[0]["policy_source"].startswith("shipped")
+    assert rows[0]["mean_return_p0"] == pytest.approx(rows[1]["mean_return_p0"], rel=1e-4)
+    assert "1 policy call" in capsys.readouterr().out

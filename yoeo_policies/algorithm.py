@@ -82,17 +82,22 @@ class YOEOLearner(nn.Module):
         levels = torch.tensor([qc.target_quantile, qc.actor_quantile, qc.uniform_quantile])
         self.register_buffer("stage2_levels", levels, persistent=False)
 
-    def compile_losses(self, autotune: bool = False) -> None:
+    def compile_losses(self, autotune: str = "off") -> None:
         """Fuse the three loss computations (forward and backward) with ``torch.compile``.
 
         The losses and, through :meth:`compile_updates`, the optimiser steps and the EMA update are compiled;
         the step stays a fixed sequence of kernels, so it can still be captured in a CUDA graph. Random draws
         use the eager generator (Inductor's ``fallback_random``), which keeps them capture-safe and seeded like
-        the eager step. ``autotune`` also lets Inductor benchmark Triton matmul templates with fused epilogues
-        (much longer compilation; not measured yet).
+        the eager step. ``autotune``: ``"gemm"`` lets Inductor benchmark Triton matmul templates with fused
+        epilogues against the BLAS kernels, ``"full"`` also tunes every pointwise and reduction kernel
+        (Inductor's ``max_autotune``; much longer compilation), ``"off"`` neither.
         """
+        if autotune not in ("off", "gemm", "full"):
+            raise ValueError(f"autotune must be 'off', 'gemm' or 'full', got {autotune!r}")
         options: dict[str, object] = {"fallback_random": True}
-        if autotune:
+        if autotune == "gemm":
+            options.update({"max_autotune_gemm": True})
+        elif autotune == "full":
             options.update({"max_autotune": True, "max_autotune_gemm": True})
         self._value_objective = torch.compile(  # type: ignore[method-assign]
             self._value_objective, dynamic=False, options=options)

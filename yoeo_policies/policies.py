@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 import warnings
 from pathlib import Path
-from typing import Any, Mapping, Sequence, TypeVar
+from typing import Any, Hashable, Mapping, Sequence, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -91,6 +91,8 @@ class _ActionBox:
                        "high": torch.from_numpy(self.high.astype(np.float32)),
                        "low_in": torch.from_numpy(low32), "high_in": torch.from_numpy(high32)}
         self._on_device: dict[tuple[str, torch.device], torch.Tensor] = {}
+        # [-1, 1] bounds (the locomotion and Adroit tasks): the affine map is the identity, only the clamp remains
+        self._unit_box = bool(np.all(self.low == -1.0) and np.all(self.high == 1.0))
 
     def _t(self, name: str, like: torch.Tensor) -> torch.Tensor:
         """Bound ``name`` on ``like``'s device, copied there once (a per-call copy would make every CUDA step
@@ -111,6 +113,8 @@ class _ActionBox:
         return np.clip(actions.astype(self.dtype), self.low_out, self.high_out)
 
     def to_env_torch(self, normalised: torch.Tensor) -> torch.Tensor:
+        if self._unit_box:
+            return self.clip_torch(normalised)
         low, high = self._t("low", normalised), self._t("high", normalised)
         return self.clip_torch(low + (normalised.float() + 1.0) / 2.0 * (high - low))
 
@@ -324,6 +328,22 @@ class _Policy(_LearnerPolicy):
         only hands out finite observations (a world that goes non-finite is frozen at its last finite one).
         """
         return self._run(obs_batch, batched=True, check_finite=check_finite)
+
+    @property
+    def stack_key(self) -> Hashable | None:
+        """Equal for policies that :meth:`stack` can evaluate as one batched pass (a packed evaluation on the warp
+        backend uses it); ``None``: this policy does not stack. Actor and BC policies of one network shape, device,
+        action space and adapter stack with each other (:func:`yoeo_policies.stacking.stack_key`)."""
+        from .stacking import stack_key
+
+        return stack_key(self)
+
+    def stack(self, policies: Sequence["_Policy"]) -> Any:
+        """``policies`` (this one among them, all of one :attr:`stack_key`) as one policy acting on their blocks of
+        observations one after another (:class:`yoeo_policies.stacking.StackedActorPolicies`)."""
+        from .stacking import StackedActorPolicies
+
+        return StackedActorPolicies(policies)
 
     def predict(
         self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True

@@ -428,6 +428,12 @@ class _Pending:
     config: dict[str, Any]
 
 
+def _stack_order(policy: Any) -> tuple[int, str]:
+    """Sort key that puts policies of one ``stack_key`` next to each other, the unstackable ones last."""
+    key = getattr(policy, "stack_key", None)
+    return (1, "") if key is None else (0, repr(key))
+
+
 def evaluate_suite(
     out_dir: str | os.PathLike[str],
     *,
@@ -557,6 +563,8 @@ def evaluate_suite(
                 declared = policy_task_kwargs(policy, env_id)
                 groups[json.dumps(declared[0] if declared else {}, sort_keys=True)].append((item, policy))
             for members in groups.values():
+                # policies that stack into one batched call on warp (actors, BC) next to each other
+                members.sort(key=lambda member: _stack_order(member[1]))
                 named = {f"{item.run.label}/{item.kind}": policy for item, policy in members}
                 done_before = bar.n
 
