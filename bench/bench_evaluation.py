@@ -136,6 +136,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rollout-graph", nargs="+", default=["off"], choices=["on", "off"],
                         help="warp rows with each whole loop step (policies, env step, bookkeeping) recorded as one "
                              "CUDA graph (on) and/or not (off, the default of evaluate() for now)")
+    parser.add_argument("--warmup-steps", type=int, default=50,
+                        help="an untimed evaluation of this many steps (one policy) per task before the timed warp "
+                             "rows, so that the first row does not carry the process's one-time costs (0: none)")
     parser.add_argument("--physics-steps", type=int, default=200,
                         help="env steps of physics alone timed per task and number of worlds")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
@@ -146,6 +149,9 @@ def main(argv: list[str] | None = None) -> None:
     torch_device = "cuda" if (args.device or "cuda").startswith("cuda") and torch.cuda.is_available() else "cpu"
     for name in args.tasks:
         task = get_task(name)
+        if "warp" in args.backends and args.warmup_steps > 0:
+            evaluate_many(make_policies(args.policies, task, 1, torch_device)[0], task, episodes=args.episodes,
+                          backend="warp", device=args.device, max_episode_steps=args.warmup_steps, progress=False)
         if "warp" in args.backends:
             variants = [(m, f, r, st) for f in args.fuse for m in args.step_graph for r in args.rollout_graph
                         for st in args.stack]
@@ -188,7 +194,8 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{row['task']} K={row['policies']} {row['backend']}: {key}: {error}")
 
     if args.json is not None:
-        args.json.write_text(json.dumps({"rows": rows, "cpu_count": os.cpu_count()}, indent=2) + "\n")
+        args.json.write_text(json.dumps({"rows": rows, "cpu_count": os.cpu_count(), "warmup_steps": args.warmup_steps},
+                                        indent=2) + "\n")
 
 
 def trajectory_physics_ms(policies: dict, task, episodes: int, device: str | None, max_steps: int | None) -> float:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evaluation import evaluate
+from evaluation import evaluate, evaluate_many
 from evaluation.warp_backend import _SYNC_EVERY
 from evaluation.warp_env import WarpBatchEnv
 
@@ -54,9 +54,18 @@ def test_shipped_policies_stack_into_one_call_per_step(tmp_path: Path, capsys: p
 
     bench = load_bench()
     out = tmp_path / "rows.json"
+    calls: list[tuple[int, object]] = []
+
+    def recording(policies, task, **options):  # noqa: ANN001, ANN202
+        calls.append((len(policies), options.get("max_episode_steps")))
+        return evaluate_many(policies, task, **options)
+
+    bench.evaluate_many = recording
     bench.main(["--policies", "shipped", "--tasks", "hopper", "--episodes", "2", "--max-steps", "10", "--packed", "3",
                 "--backends", "warp", "--device", "cpu", "--stack", "on", "off", "--physics-steps", "2",
-                "--json", str(out)])
+                "--warmup-steps", "4", "--json", str(out)])
+    assert calls[0] == (1, 4)  # the untimed warm-up comes first, then the timed rows
+    assert calls[1] == (3, 10)
     rows = json.loads(out.read_text())["rows"]
     assert [r["policies"] for r in rows] == [3, 3]
     assert "1 policy call" in rows[0]["backend"] and "policy call" not in rows[1]["backend"]

@@ -14,6 +14,7 @@ from kitchen_support import tiny_policy
 from yoeo_policies import BCConfig, YOEOConfig
 from yoeo_policies.algorithm import YOEOLearner
 from yoeo_policies.bc import BCLearner
+from yoeo_policies.data.adapters import IdentityAdapter
 from yoeo_policies.data.episodes import from_arrays
 from yoeo_policies.policies import ActorPolicy, BCPolicy, NonParametricPolicy
 from yoeo_policies.stacking import StackedActorPolicies, stack_key
@@ -76,6 +77,7 @@ def test_what_does_not_stack() -> None:
     a, b = actor(0), actor(1)
     assert stack_key(a) == stack_key(b) == stack_key(bc(2))
     assert stack_key(actor(0, hidden=(32, 16))) != stack_key(a)
+    assert stack_key(actor(0, adapter=IdentityAdapter(OBS))) == stack_key(a)  # (an identity adapter's recorded dim)
     other_box = gym.spaces.Box(-2.0, 2.0, (ACT,), np.float32)
     assert stack_key(actor(0, action_space=other_box)) != stack_key(a)
     with pytest.raises(ValueError, match="do not stack"):

@@ -124,3 +124,21 @@ def test_actor_diagnostics_count_saturated_action_components_and_compare_with_th
     assert report["mean_abs_action_minus_data"] == pytest.approx(float((proposed - data).abs().mean()))
     expected = (q.min_members(obs, proposed) - q.min_members(obs, data)).mean()
     assert report["mean_min_q_actor_minus_data"] == pytest.approx(float(expected))
+
+
+def test_the_trainer_compiles_the_losses_with_the_configured_autotuning(monkeypatch, tmp_path):
+    from yoeo_policies.algorithm import YOEOLearner
+    from yoeo_policies.cli import build_parser, _config_from_args
+
+    modes: list[str] = []
+    monkeypatch.setattr(YOEOLearner, "compile_losses", lambda self, autotune="off": modes.append(autotune))
+    config = tiny_config(4, compile_losses=True, compile_autotune="gemm")
+    train(contextual_bandit_dataset(num_samples=200, seed=0), config, device="cpu", progress=False,
+          out_dir=tmp_path / "run")
+    assert modes == ["gemm"]
+    assert json.loads((tmp_path / "run" / "train_config.json").read_text())["yoeo"]["compile_autotune"] == "gemm"
+    args = build_parser().parse_args(["train", "--dataset", "synthetic:hopper", "--out", str(tmp_path / "x"),
+                                      "--compile-autotune", "full"])
+    assert _config_from_args(args, "synthetic:hopper").compile_autotune == "full"
+    with pytest.raises(ValueError, match="compile_autotune"):
+        YOEOConfig(compile_autotune="on")  # type: ignore[arg-type]

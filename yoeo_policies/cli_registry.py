@@ -105,6 +105,18 @@ def cmd_registry_prune(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_registry_report(args: argparse.Namespace) -> int:
+    """Print the registry's results table (the suite report's columns) and write its Markdown, PNG and JSON."""
+    from .registry_report import build_registry_report
+    from .suite_report import write_report
+
+    report = build_registry_report(args.registry)
+    print(report.markdown(), end="")
+    for path in write_report(report, args.out_md, args.out_png, args.out_json):
+        print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
 def _slim_modules(text: str | None) -> list[str] | None:
     if text is None:
         return None
@@ -203,6 +215,17 @@ def add_commands(subparsers: Any) -> None:
                         "for the shipped registry, no budget for --registry)")
     q.add_argument("--json", action="store_true", help="print the sizes as JSON")
     q.set_defaults(func=_guarded(cmd_registry_size))
+    q = commands.add_parser(
+        "report", help="per dataset: data, BC, YOEO pi_phi and pi~ of the latest suite-published revisions",
+        description="The results table of a registry, with the columns of yoeo suite-report (the data's own score, "
+                    "BC, YOEO pi_phi and pi~ as mean ± std over the published training seeds, the paper's Table 1) "
+                    "from the latest revision of every policy published by yoeo suite-publish; a Markdown table, "
+                    "a bar chart and JSON.")
+    q.add_argument("--registry", default=None, help="registry directory (default: the shipped registry)")
+    q.add_argument("--out-md", default=None, help="write the Markdown table here")
+    q.add_argument("--out-png", default=None, help="write the bar chart (PNG) here")
+    q.add_argument("--out-json", default=None, help="write the aggregate as JSON here")
+    q.set_defaults(func=_guarded(cmd_registry_report))
     q = commands.add_parser("prune", help="remove superseded revisions (all but each policy's newest) from a registry")
     q.add_argument("--registry", required=True,
                    help="registry directory to prune (the shipped one is yoeo_policies/pretrained/ in a checkout)")

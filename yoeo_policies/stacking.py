@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any, Hashable, Mapping, Sequence
 import numpy as np
 import torch
 
+from .data.adapters import IdentityAdapter
 from .nn import DeterministicActor, EnsembleMLP
 
 if TYPE_CHECKING:
@@ -51,7 +52,9 @@ def stack_key(policy: "_Policy") -> Hashable | None:
         str(weight.device),
         str(weight.dtype),
         tuple(tuple(layer.weight.shape[1:]) for layer in actor.net.layers),
-        json.dumps(policy.adapter.to_json(), sort_keys=True),
+        # identity adapters pass flat observations through whatever dimension they record
+        "identity" if isinstance(policy.adapter, IdentityAdapter)
+        else json.dumps(policy.adapter.to_json(), sort_keys=True),
         str(np.dtype(space.dtype)),
         np.asarray(space.low, dtype=np.float64).tobytes(),
         np.asarray(space.high, dtype=np.float64).tobytes(),

@@ -309,6 +309,18 @@ def is_current(payload: Mapping[str, Any] | None, options: EvalOptions,
 # --------------------------------------------------------------------------------------------------- dataset score
 
 
+def _manifest_label(path: str | os.PathLike[str] | None, dataset_id: str) -> str:
+    """A manifest's path from its ``datasets/`` folder on (``datasets/locomotion/hopper-medium-v0.json``), so that
+    reports name it without this machine's directories; the dataset id when it has no path."""
+    if not path:
+        return dataset_id
+    parts = Path(path).parts
+    if "datasets" in parts:
+        start = len(parts) - 1 - parts[::-1].index("datasets")
+        return "/".join(parts[start:])
+    return Path(path).name
+
+
 def dataset_score(
     dataset_id: str,
     sha256: str | None,
@@ -331,7 +343,7 @@ def dataset_score(
     if (record is not None and record.minari_id == dataset_id and (sha256 is None or record.sha256 == sha256)
             and record.normalised_score is not None):
         return {"score": float(record.normalised_score), "mean_return": float(record.mean_return),
-                "episodes": int(record.episodes), "source": f"manifest {manifest.path or dataset_id}"}
+                "episodes": int(record.episodes), "source": f"manifest {_manifest_label(manifest.path, dataset_id)}"}
     if dataset is None or env_id is None:
         return None
     from evaluation.reference import D4RL_REFERENCES

@@ -190,6 +190,7 @@ class SuiteReport:
     notes: list[str]
     settings: list[dict[str, Any]]
     storage_dtype: str = "float32"  # the evaluated copies' tensor storage (float16: the slim copies)
+    title: str = "YOEO suite: ours (generated data, mean ± std over seeds) vs paper Table 1"  # the chart's
 
     def markdown(self) -> str:
         """The table with a header line and the notes."""
@@ -214,9 +215,10 @@ class SuiteReport:
         return {"out_dir": str(self.out_dir), "rows": [r.to_dict() for r in self.rows], "notes": list(self.notes),
                 "settings": list(self.settings), "storage_dtype": self.storage_dtype}
 
-    def plot(self, path: str | os.PathLike[str]) -> Path:
+    def plot(self, path: str | os.PathLike[str], per_panel: int = 12) -> Path:
         """A bar chart (data, BC, YOEO pi_phi, YOEO pi~ per dataset; error bars: std over seeds; the paper's
-        numbers as markers), written atomically as PNG."""
+        numbers as markers), written atomically as PNG; more than ``per_panel`` datasets are drawn in panels of at
+        most that many, one above the other."""
         import matplotlib
 
         matplotlib.use("Agg")
@@ -225,34 +227,41 @@ class SuiteReport:
 
         if not self.rows:
             raise SuiteEvalError("nothing to plot: the suite has no evaluated runs (run `yoeo suite-evaluate` first)")
+        if per_panel < 1:
+            raise ValueError(f"per_panel must be >= 1, got {per_panel}")
         series = [("data", "tab:gray", lambda r: (r.data_score, None), None),
                   ("BC", "tab:orange", lambda r: (r.bc.mean, r.bc.std), "bc"),
                   ("YOEO π_φ", "tab:blue", lambda r: (r.actor.mean, r.actor.std), "yoeo_actor"),
                   ("YOEO π~", "tab:green", lambda r: (r.nonparametric.mean, r.nonparametric.std),
                    "yoeo_nonparametric")]
-        x = np.arange(len(self.rows))
+        panels = -(-len(self.rows) // per_panel)
+        per_panel = -(-len(self.rows) // panels)  # spread the rows evenly over the panels
+        chunks = [self.rows[i:i + per_panel] for i in range(0, len(self.rows), per_panel)]
         width = 0.2
-        fig, ax = plt.subplots(figsize=(max(7.0, 1.3 * len(self.rows) + 3.5), 4.2))
+        fig, axes = plt.subplots(len(chunks), 1, squeeze=False,
+                                 figsize=(max(7.0, 1.3 * per_panel + 3.5), 4.2 * len(chunks)))
         marked = False
-        for k, (label, color, get, paper_field) in enumerate(series):
-            offset = (k - 1.5) * width
-            values = [get(r) for r in self.rows]
-            means = [np.nan if m is None else m for m, _ in values]
-            errors = [0.0 if s is None else s for _, s in values]
-            ax.bar(x + offset, means, width, yerr=errors if any(errors) else None, capsize=3, color=color,
-                   label=label, error_kw={"elinewidth": 1})
-            if paper_field is not None:
-                paper = [np.nan if r.paper is None else getattr(r.paper, paper_field) for r in self.rows]
-                if not all(math.isnan(v) for v in paper):
-                    ax.scatter(x + offset, paper, marker="D", s=22, color="black", zorder=3,
-                               label=None if marked else "paper (D4RL data)")
-                    marked = True
-        ax.axhline(0.0, color="black", lw=0.8)
-        ax.set_xticks(x, [r.d4rl or r.dataset for r in self.rows], rotation=30, ha="right")
-        ax.set_ylabel("D4RL-normalised score")
-        ax.set_title("YOEO suite: ours (generated data, mean ± std over seeds) vs paper Table 1")
-        ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
-        fig.tight_layout()
+        for ax, rows in zip(axes[:, 0], chunks):
+            x = np.arange(len(rows))
+            for k, (label, color, get, paper_field) in enumerate(series):
+                offset = (k - 1.5) * width
+                values = [get(r) for r in rows]
+                means = [np.nan if m is None else m for m, _ in values]
+                errors = [0.0 if s is None else s for _, s in values]
+                ax.bar(x + offset, means, width, yerr=errors if any(errors) else None, capsize=3, color=color,
+                       label=label if ax is axes[0, 0] else None, error_kw={"elinewidth": 1})
+                if paper_field is not None:
+                    paper = [np.nan if r.paper is None else getattr(r.paper, paper_field) for r in rows]
+                    if not all(math.isnan(v) for v in paper):
+                        ax.scatter(x + offset, paper, marker="D", s=22, color="black", zorder=3,
+                                   label=None if marked else "paper (D4RL data)")
+                        marked = True
+            ax.axhline(0.0, color="black", lw=0.8)
+            ax.set_xticks(x, [r.d4rl or r.dataset for r in rows], rotation=30, ha="right")
+            ax.set_ylabel("D4RL-normalised score")
+        fig.suptitle(self.title)
+        fig.legend(fontsize=8, loc="upper center", ncol=5, bbox_to_anchor=(0.5, 1.0 - 0.35 / fig.get_figheight()))
+        fig.tight_layout(rect=(0.0, 0.0, 1.0, 1.0 - 0.6 / fig.get_figheight()))
         return write_figure_png(fig, path)
 
 
@@ -364,7 +373,8 @@ def build_report(out_dir: str | os.PathLike[str] | Sequence[str | os.PathLike[st
         rows.append(ReportRow(
             dataset=dataset, env_id=info[dataset].get("env_id"), d4rl=name,
             data_score=info[dataset].get("data_score"), data_score_source=info[dataset].get("data_score_source"),
-            bc=_stat(kinds["bc"]), actor=_stat(kinds["actor"]), nonparametric=_stat(kinds["nonparametric"]),
+            bc=seed_stat(kinds["bc"]), actor=seed_stat(kinds["actor"]),
+            nonparametric=seed_stat(kinds["nonparametric"]),
             paper=PAPER_TABLE1.get(name) if name else None, steps=steps.get(dataset, {})))
     for row in rows:
         if row.data_score is not None and not str(row.data_score_source or "").startswith("manifest"):
@@ -385,7 +395,8 @@ def build_report(out_dir: str | os.PathLike[str] | Sequence[str | os.PathLike[st
     return SuiteReport(out, rows, notes, settings, storage_dtype)
 
 
-def _stat(pairs: Sequence[tuple[str, float]]) -> SeedStat:
+def seed_stat(pairs: Sequence[tuple[str, float]]) -> SeedStat:
+    """The :class:`SeedStat` of ``(run, score)`` pairs."""
     return SeedStat(tuple(v for _, v in pairs), tuple(r for r, _ in pairs))
 
 

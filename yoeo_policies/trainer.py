@@ -45,7 +45,7 @@ DEFAULT_CHECKPOINT_INTERVAL_S = 120.0
 
 #: Config fields a resumed YOEO run may change (every other field must match the resume point's). A stage's
 #: steps may be raised, or lowered to no fewer than the steps it has done; a finished stage's steps stay.
-RESUMABLE_OVERRIDES = ("value.steps", "action_value.steps", "snapshot_interval")
+RESUMABLE_OVERRIDES = ("value.steps", "action_value.steps", "snapshot_interval", "compile_autotune")
 
 SNAPSHOT_DIR = "snapshots"
 #: Snapshots are what a shipped revision is: the policies' networks in half precision.
@@ -642,7 +642,7 @@ class YOEORun(StagedRun):
         self.learner: YOEOLearner = YOEOLearner(dataset.obs_dim, dataset.act_dim, config).to(device)
         self.learner.make_optimizers(capturable=should_capture(config.capture, device))
         if compiled_losses:
-            self.learner.compile_losses()
+            self.learner.compile_losses(autotune=config.compile_autotune)
         self.log = MetricsLog(out_path)
         self.report: dict[str, Any] = {}
         rows, self.report["mc_returns"] = diagnostics.diagnostic_rows(sampler, config.diagnostics_states, config.gamma,
