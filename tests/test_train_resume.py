@@ -192,7 +192,7 @@ def test_resuming_with_another_dataset_or_configuration_is_refused_naming_the_fi
     changed = tiny_yoeo()
     changed.action_value.regularizer_weight = 0.5
     with pytest.raises(ResumeMismatchError, match=r"'action_value.regularizer_weight' is 0.5, the run started with "
-                                                  r"0.1.*only value.steps, action_value.steps, snapshot_interval may change"):
+                                                  r"0.1.*only value.steps, action_value.steps, snapshot_interval, compile_autotune may change"):
         _yoeo(bandit, out, changed, resume=True)
     with pytest.raises(ResumeMismatchError, match=r"stage1 finished after 12 steps, so value.steps stays 12"):
         _yoeo(bandit, out, tiny_yoeo(steps=20), resume=True)
