@@ -1,0 +1,31 @@
+"""The actor-saturation onset diagnostic runs end to end and reports consistent fractions."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+
+def load_script():
+    path = Path(__file__).resolve().parents[1] / "bench" / "actor_saturation_onset.py"
+    spec = importlib.util.spec_from_file_location("actor_saturation_onset", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)  # type: ignore[union-attr]
+    return module
+
+
+def test_rows_per_variant_and_step_with_fractions_in_range(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "rows.json"
+    load_script().main(["--dataset", "synthetic:hopper:1500", "--episodes", "20", "--value-steps", "3", "--at", "2", "1",
+                        "--states", "200", "--standardise", "off", "on", "--json", str(out)])
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["observations"], r["step"]) for r in rows] == [("raw", 1), ("raw", 2), ("standardised", 1),
+                                                              ("standardised", 2)]
+    for row in rows:
+        assert 0.0 <= row["saturated"] <= 1.0 and 0.0 <= row["violation_tau1"] <= 1.0
+        assert row["mean_abs_pre_tanh"] > 0 and len(row["y_levels"]) == 3
+    # the data's own saturation does not depend on the step or on the observations' scaling
+    assert len({round(r["data_saturated"], 6) for r in rows}) == 1
+    text = capsys.readouterr().out
+    assert "Q > Y(tau_1) at actor samples" in text and "standardised: mean Y(s; 0.5 / tau_1 / tau_2)" in text
