@@ -2,22 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
-
-def load_script():
-    path = Path(__file__).resolve().parents[1] / "bench" / "actor_saturation_onset.py"
-    spec = importlib.util.spec_from_file_location("actor_saturation_onset", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)  # type: ignore[union-attr]
-    return module
+from bench_support import load_bench_script
 
 
 def test_rows_per_variant_and_step_with_fractions_in_range(tmp_path: Path, capsys) -> None:
     out = tmp_path / "rows.json"
-    load_script().main(["--dataset", "synthetic:hopper:1500", "--episodes", "20", "--value-steps", "3", "--at", "2", "1",
+    load_bench_script("actor_saturation_onset").main(["--dataset", "synthetic:hopper:1500", "--episodes", "20", "--value-steps", "3", "--at", "2", "1",
                         "--states", "200", "--standardise", "off", "on", "--json", str(out)])
     rows = json.loads(out.read_text())["rows"]
     assert [(r["observations"], r["step"]) for r in rows] == [("raw", 1), ("raw", 2), ("standardised", 1),

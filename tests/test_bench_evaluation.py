@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from bench_support import load_bench_script
 from evaluation import evaluate, evaluate_many
 from evaluation.warp_backend import _SYNC_EVERY
 from evaluation.warp_env import WarpBatchEnv
@@ -16,11 +16,7 @@ pytest.importorskip("mujoco_warp")
 
 
 def load_bench():
-    path = Path(__file__).resolve().parents[1] / "bench" / "bench_evaluation.py"
-    spec = importlib.util.spec_from_file_location("bench_evaluation", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)  # type: ignore[union-attr]
-    return module
+    return load_bench_script("bench_evaluation")
 
 
 class CountingPolicy:
