@@ -140,5 +140,11 @@ def test_the_trainer_compiles_the_losses_with_the_configured_autotuning(monkeypa
     args = build_parser().parse_args(["train", "--dataset", "synthetic:hopper", "--out", str(tmp_path / "x"),
                                       "--compile-autotune", "full"])
     assert _config_from_args(args, "synthetic:hopper").compile_autotune == "full"
+    from yoeo_policies.cli import _check_train_options
+
+    bc_args = build_parser().parse_args(["train", "--algorithm", "bc", "--dataset", "synthetic:hopper", "--out",
+                                         str(tmp_path / "bc"), "--compile-autotune", "gemm"])
+    with pytest.raises(ValueError, match="--compile-autotune applies only to --algorithm yoeo"):
+        _check_train_options(bc_args)
     with pytest.raises(ValueError, match="compile_autotune"):
         YOEOConfig(compile_autotune="on")  # type: ignore[arg-type]

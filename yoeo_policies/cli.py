@@ -96,7 +96,7 @@ def _env_spaces(env_id: str | None, env_kwargs: dict | None = None):
 #: gym.make kwargs that change an env's observation or action space (recorded by our kitchen datasets).
 _SPACE_KWARGS = ("tasks_to_complete",)
 
-_YOEO_ONLY = ("value_steps", "q_steps", "regularizer_weight")
+_YOEO_ONLY = ("value_steps", "q_steps", "regularizer_weight", "compile_autotune")
 
 
 def _check_train_options(args: argparse.Namespace) -> None:
