@@ -28,12 +28,12 @@ if TYPE_CHECKING:
 def _actor_parts(policy: "_Policy") -> tuple[DeterministicActor, torch.Tensor | None, torch.Tensor | None] | None:
     """The actor network of ``policy`` and its input standardisation (``None``: none), or ``None`` when
     ``policy`` acts through something else."""
-    from .bc import BCLearner
     from .policies import ActorPolicy, BCPolicy
 
+    # exact classes: a subclass may act otherwise (BCPolicy holds a BCLearner, which its constructor checks)
     if type(policy) is ActorPolicy:
         return policy.learner.actor, None, None
-    if type(policy) is BCPolicy and isinstance(policy.learner, BCLearner):
+    if type(policy) is BCPolicy:
         return policy.learner.actor, policy.learner.obs_mean, policy.learner.obs_std
     return None
 
