@@ -119,9 +119,6 @@ def main() -> None:
         print(f"\n{r['stage']}, TF32 {r['tf32']}, autotuned {r['autotune']}, BLAS {r['blas']}, splits {r['splits']}: costliest kernels (us per step, launches per step)")
         for name, us, n in r["kernels_by_name"][:10]:
             print(f"  {us:7.1f}  x{n:<3} {name[:110]}")
-    if args.json:
-        with open(args.json, "w") as handle:
-            json.dump({"device": torch.cuda.get_device_name(device), "rows": rows}, handle, indent=2)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from .suite_eval import SuiteEvalError, dataset_score
-from .suite_report import DATA_NOTE, PAPER_NOTE, PAPER_TABLE1, ReportRow, SuiteReport, d4rl_name, seed_stat
+from .suite_report import (DATA_NOTE, PAPER_NOTE, PAPER_TABLE1, ReportRow, SuiteReport, d4rl_name, run_steps,
+                           seed_stat)
 
 #: The policy kinds of a suite-published YOEO revision and of its BC baseline, in the suite block's seed records.
 _KINDS = ("bc", "actor", "nonparametric")
@@ -72,12 +73,9 @@ def build_registry_report(root: str | os.PathLike[str] | None = None) -> SuiteRe
     other_generation = []
     for dataset in sorted(grouped, key=lambda d: (str(info[d].get("env_id")), d)):
         name = d4rl_name(dataset)
-        score = dataset_score(dataset, info[dataset].get("sha256"), info[dataset].get("env_id"))
-        if score is None:  # the manifest records another generation of the data (same recipe, another machine)
-            score = dataset_score(dataset, None, info[dataset].get("env_id"))
-            if score is not None:
-                score["source"] += " (its recorded generation; the policies were trained on another one)"
-                other_generation.append(name or dataset)
+        score = dataset_score(dataset, info[dataset].get("sha256"), info[dataset].get("env_id"), other_generation=True)
+        if score is not None and score.get("other_generation"):
+            other_generation.append(name or dataset)
         kinds = grouped[dataset]
         rows.append(ReportRow(
             dataset=dataset, env_id=info[dataset].get("env_id"), d4rl=name,
@@ -103,14 +101,11 @@ def build_registry_report(root: str | os.PathLike[str] | None = None) -> SuiteRe
 
 
 def _training_steps(checkpoint_dir: Path, algorithm: str) -> Any:
-    """The steps a published checkpoint ran (``[stage 1, stage 2]`` for YOEO, an int for BC), or ``None``."""
+    """The steps a published checkpoint ran (``[stage 1, stage 2]`` for YOEO, an int for BC; its config records
+    the steps that ran), or ``None``."""
     try:
-        training = json.loads((checkpoint_dir / "config.json").read_text(encoding="utf-8")).get("training") or {}
+        block = json.loads((checkpoint_dir / "config.json").read_text(encoding="utf-8")).get(f"{algorithm}_config")
     except (OSError, ValueError, AttributeError):
         return None
-    if algorithm == "bc":
-        return training.get("steps")
-    if "stage1_steps" in training or "stage2_steps" in training:
-        return [training.get("stage1_steps"), training.get("stage2_steps")]
-    return None
+    return run_steps(block, algorithm) if isinstance(block, dict) else None
 

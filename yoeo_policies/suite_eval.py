@@ -326,12 +326,15 @@ def dataset_score(
     sha256: str | None,
     env_id: str | None,
     dataset: EpisodeDataset | None = None,
+    other_generation: bool = False,
 ) -> dict[str, Any] | None:
     """The dataset's own D4RL-normalised score and where it comes from.
 
     The manifest's generation record when it describes exactly these data (same id and sha256), else the mean
     return of the dataset's finished episodes (all, when none finished) normalised with D4RL's reference for
     ``env_id`` (the first ``episode_steps`` steps when the reference sets them); ``None`` when neither is possible.
+    ``other_generation``: without the dataset, accept the manifest's record of another generation of the data (same
+    id, other sha256: the recipe run on another machine); the result then says so (``"other_generation": True``).
     """
     try:
         from .generation import find_manifest
@@ -340,10 +343,14 @@ def dataset_score(
     except Exception:  # noqa: BLE001 - no manifest (or an unreadable one): fall back to the data
         manifest = None
     record = getattr(manifest, "generated", None)
-    if (record is not None and record.minari_id == dataset_id and (sha256 is None or record.sha256 == sha256)
-            and record.normalised_score is not None):
-        return {"score": float(record.normalised_score), "mean_return": float(record.mean_return),
-                "episodes": int(record.episodes), "source": f"manifest {_manifest_label(manifest.path, dataset_id)}"}
+    if record is not None and record.minari_id == dataset_id and record.normalised_score is not None:
+        same = sha256 is None or record.sha256 == sha256
+        if same or (other_generation and dataset is None):
+            source = f"manifest {_manifest_label(manifest.path, dataset_id)}"
+            if not same:
+                source += " (its recorded generation; the policies were trained on another one)"
+            return {"score": float(record.normalised_score), "mean_return": float(record.mean_return),
+                    "episodes": int(record.episodes), "source": source, "other_generation": not same}
     if dataset is None or env_id is None:
         return None
     from evaluation.reference import D4RL_REFERENCES

@@ -299,7 +299,8 @@ def _trained_config(run: Any) -> Mapping[str, Any]:
     return run.config
 
 
-def _run_steps(run_config: Mapping[str, Any], algorithm: str) -> Any:
+def run_steps(run_config: Mapping[str, Any], algorithm: str) -> Any:
+    """The steps a run's configuration sets: ``[stage 1, stage 2]`` for YOEO, an int for BC."""
     if algorithm == "bc":
         return run_config.get("steps")
     return [(run_config.get("value") or {}).get("steps"), (run_config.get("action_value") or {}).get("steps")]
@@ -363,7 +364,7 @@ def build_report(out_dir: str | os.PathLike[str] | Sequence[str | os.PathLike[st
         trained = _trained_config(run)
         if trained:
             steps.setdefault(dataset, {}).setdefault(run.algorithm, [])
-            value = _run_steps(trained, run.algorithm)
+            value = run_steps(trained, run.algorithm)
             if value not in steps[dataset][run.algorithm]:
                 steps[dataset][run.algorithm].append(value)
     rows = []
