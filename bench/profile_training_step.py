@@ -68,9 +68,10 @@ def main() -> None:
     parser.add_argument("--act-dim", type=int, default=3)
     parser.add_argument("--tf32", nargs="+", default=["off", "on"], choices=["off", "on"])
     parser.add_argument("--no-compile", action="store_true", help="profile the uncompiled losses")
-    parser.add_argument("--autotune", nargs="+", default=["off"], choices=["off", "gemm", "full"],
-                        help="compile the losses without Inductor's autotuning, with its matmul autotuning (Triton "
-                             "templates with fused epilogues), and/or with every kernel tuned (max_autotune)")
+    parser.add_argument("--autotune", nargs="+", default=["off"], choices=["off", "table", "gemm", "full"],
+                        help="compile the losses without Inductor's autotuning, with the shipped gemm table's matmul "
+                             "kernels (table), with its matmul autotuning (Triton templates with fused epilogues), "
+                             "and/or with every kernel tuned (max_autotune)")
     parser.add_argument("--blas", nargs="+", default=["default"], choices=["default", "cublas", "cublaslt"],
                         help="torch's preferred BLAS library for the matmuls (torch.backends.cuda.preferred_blas_library)")
     parser.add_argument("--weight-grad-splits", type=int, nargs="+", default=[1],
@@ -101,9 +102,10 @@ def main() -> None:
                 wall_ms = timed(step, args.timed_steps, device)
                 kernels, kernel_us, by_name = kernel_table(step, args.steps)
                 rows.append({"tf32": precision, "autotune": autotune, "blas": blas, "splits": splits, "stage": stage, "wall_ms": wall_ms, "kernels": kernels,
-                             "kernel_us": kernel_us, "compile_s": compile_s, "kernels_by_name": by_name})
+                             "kernel_us": kernel_us, "compile_s": compile_s, "gemm_table": learner.gemm_table,
+                             "kernels_by_name": by_name})
                 print(f"{stage}, TF32 {precision}, autotune {autotune}: {wall_ms:.3f} ms/step, {kernels} kernels, "
-                      f"compiled and captured in {compile_s:.0f} s", flush=True)
+                      f"compiled and captured in {compile_s:.0f} s, gemm table {learner.gemm_table}", flush=True)
                 if args.json:  # after every row, so that a run cut short keeps what it measured
                     with open(args.json, "w") as handle:
                         json.dump({"device": torch.cuda.get_device_name(device), "rows": rows}, handle, indent=2)

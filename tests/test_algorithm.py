@@ -164,7 +164,7 @@ def test_config_rejects_unknown_and_inconsistent_fields():
 @pytest.mark.slow
 def test_compile_losses_refuses_an_unknown_autotune_mode():
     learner = YOEOLearner(2, 1, YOEOConfig())
-    with pytest.raises(ValueError, match="'off', 'gemm' or 'full'"):
+    with pytest.raises(ValueError, match="'off', 'table', 'gemm' or 'full'"):
         learner.compile_losses(autotune="on")
 
 

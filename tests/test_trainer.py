@@ -148,3 +148,4 @@ def test_the_trainer_compiles_the_losses_with_the_configured_autotuning(monkeypa
         _check_train_options(bc_args)
     with pytest.raises(ValueError, match="compile_autotune"):
         YOEOConfig(compile_autotune="on")  # type: ignore[arg-type]
+    assert YOEOConfig().compile_autotune == "table"  # the shipped gemm table where one fits the GPU

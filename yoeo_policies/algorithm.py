@@ -10,11 +10,13 @@ Every step is a fixed sequence of tensor ops with no host synchronisation, so it
 from __future__ import annotations
 
 import copy
-from typing import Callable
+import functools
+from typing import Any, Callable
 
 import torch
 from torch import nn
 
+from . import gemm_table
 from .config import YOEOConfig
 from .data.nstep import NStepBatch, NStepSampler
 from .nn import (ActionValueEnsemble, DeterministicActor, QuantileValueEnsemble, kernels_and_biases,
@@ -60,6 +62,23 @@ def lookup_value_levels(table: torch.Tensor, indices: torch.Tensor) -> torch.Ten
     return torch.gather(table, 1, indices.unsqueeze(-1).expand(-1, -1, table.shape[-1]))
 
 
+def _compile_with_backward(fn: Callable[..., Any], options: dict[str, object]) -> Callable[..., Any]:
+    """``torch.compile(fn)`` whose backward graph is compiled with its forward, in the calling thread.
+
+    By default AOTAutograd compiles a backward lazily, during the first ``backward()``, which on CUDA runs in
+    autograd's device thread; Inductor's choices handler (the gemm table's lookup) is per thread and would not
+    apply there.
+    """
+    compiled = torch.compile(fn, dynamic=False, options=options)
+
+    @functools.wraps(fn)
+    def call(*args: Any, **kwargs: Any) -> Any:
+        with torch._functorch.config.patch(force_non_lazy_backward_lowering=True):
+            return compiled(*args, **kwargs)
+
+    return call
+
+
 class YOEOLearner(nn.Module):
     """The networks, optimisers and the two update steps of YOEO."""
 
@@ -77,6 +96,7 @@ class YOEOLearner(nn.Module):
         self._compiled_updates = False
         self._capturable = False
         self._ema = _ema_update
+        self.gemm_table: str | None = None  # the gemm table file the compiled losses use (compile_losses)
         # Y levels of the stage-2 step (target median, tau_1, tau_2), kept on the module's device so that a
         # captured step makes no host-to-device copy.
         levels = torch.tensor([qc.target_quantile, qc.actor_quantile, qc.uniform_quantile])
@@ -88,22 +108,33 @@ class YOEOLearner(nn.Module):
         The losses and, through :meth:`compile_updates`, the optimiser steps and the EMA update are compiled;
         the step stays a fixed sequence of kernels, so it can still be captured in a CUDA graph. Random draws
         use the eager generator (Inductor's ``fallback_random``), which keeps them capture-safe and seeded like
-        the eager step. ``autotune``: ``"gemm"`` lets Inductor benchmark Triton matmul templates with fused
-        epilogues against the BLAS kernels, ``"full"`` also tunes every pointwise and reduction kernel
-        (Inductor's ``max_autotune``; much longer compilation), ``"off"`` neither.
+        the eager step. ``autotune``:
+
+        - ``"table"``: the matmul kernels recorded in the gemm table for this GPU's compute capability
+          (:func:`yoeo_policies.gemm_table.find_table`), without benchmarking; matmuls it does not list, and devices
+          without a table (the CPU), compile as with ``"off"``. :attr:`gemm_table` names the table used.
+        - ``"gemm"``: Inductor benchmarks Triton matmul templates with fused epilogues against the BLAS kernels.
+        - ``"full"``: ``"gemm"`` and every pointwise and reduction kernel tuned (``max_autotune``; much longer).
+        - ``"off"``: none of these.
         """
-        if autotune not in ("off", "gemm", "full"):
-            raise ValueError(f"autotune must be 'off', 'gemm' or 'full', got {autotune!r}")
+        if autotune not in ("off", "table", "gemm", "full"):
+            raise ValueError(f"autotune must be 'off', 'table', 'gemm' or 'full', got {autotune!r}")
         options: dict[str, object] = {"fallback_random": True}
-        if autotune == "gemm":
+        self.gemm_table = None
+        if autotune == "table":
+            device = next(self.parameters()).device
+            path = gemm_table.find_table(device)
+            if path is not None:
+                options.update(gemm_table.table_compile_options(gemm_table.read_table(path)["entries"]))
+                gemm_table.install_table_choices()
+                self.gemm_table = str(path)
+        elif autotune == "gemm":
             options.update({"max_autotune_gemm": True})
         elif autotune == "full":
             options.update({"max_autotune": True, "max_autotune_gemm": True})
-        self._value_objective = torch.compile(  # type: ignore[method-assign]
-            self._value_objective, dynamic=False, options=options)
-        self.action_value_loss = torch.compile(  # type: ignore[method-assign]
-            self.action_value_loss, dynamic=False, options=options)
-        self.actor_loss = torch.compile(self.actor_loss, dynamic=False, options=options)  # type: ignore[method-assign]
+        self._value_objective = _compile_with_backward(self._value_objective, options)  # type: ignore[method-assign]
+        self.action_value_loss = _compile_with_backward(self.action_value_loss, options)  # type: ignore[method-assign]
+        self.actor_loss = _compile_with_backward(self.actor_loss, options)  # type: ignore[method-assign]
         self.compile_updates()
 
     def compile_updates(self) -> None:

@@ -372,10 +372,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--snapshot-interval", type=int, default=None, metavar="STEPS",
                    help="write a float16 policy snapshot every STEPS steps of the last stage (YOEO: stage 2) into "
                         "OUT/snapshots/, for learning curves (yoeo suite-curve); default none")
-    p.add_argument("--compile-autotune", default=None, choices=["off", "gemm", "full"],
-                   help="yoeo: Inductor autotuning of the compiled losses (default off); gemm: Triton matmuls with "
-                        "fused epilogues, 13-16%% faster steps on an H100 for about 5 min more compilation per "
-                        "obs/act shape (cached afterwards), worth it for runs of several million steps")
+    p.add_argument("--compile-autotune", default=None, choices=["off", "table", "gemm", "full"],
+                   help="yoeo: matmul kernels of the compiled losses (default table: the shipped gemm table of this "
+                        "GPU architecture, Triton matmuls with fused epilogues, no benchmarking; BLAS where it has "
+                        "none); gemm: Inductor's autotuning (minutes of compilation); full: every kernel tuned; "
+                        "off: BLAS only")
     p.add_argument("--download", action="store_true", help="allow downloading a Minari dataset")
     p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                    help="stop after this many seconds of this call, write the resume point DIR/resume/ and print "

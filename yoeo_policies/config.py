@@ -90,9 +90,10 @@ class YOEOConfig:
     nonparametric: NonParametricConfig = field(default_factory=NonParametricConfig)
     capture: Literal["auto", "cuda-graph", "none"] = "auto"  # CUDA-graph the training step on CUDA
     compile_losses: bool | Literal["auto"] = "auto"  # torch.compile the losses; "auto": on CUDA (faster there)
-    # Inductor autotuning of the compiled losses: "gemm" Triton matmuls with fused epilogues (H100: 13-16% faster
-    # steps, about 5 min more compilation per obs/act shape until its cache is warm), "full" every kernel too
-    compile_autotune: Literal["off", "gemm", "full"] = "off"
+    # matmul kernels of the compiled losses: "table" those recorded in the shipped gemm table of this GPU
+    # architecture (Triton matmuls with fused epilogues, no benchmarking; BLAS where the table has none or on the
+    # CPU), "gemm" Inductor's autotuning (minutes of compilation), "full" every kernel tuned, "off" BLAS only
+    compile_autotune: Literal["off", "table", "gemm", "full"] = "table"
     tf32: bool = True  # CUDA float32 matmuls on TF32 tensor cores, as TensorFlow (the authors') does by default
     weight_grad_splits: int = 1  # row blocks of the ensembles' weight-gradient matmuls (GPU occupancy; same maths)
     log_interval: int = 1000  # steps between logged metrics
@@ -129,7 +130,8 @@ class YOEOConfig:
              "nonparametric.index must be auto, exact, ivf or hnsw"),
             (self.capture in ("auto", "cuda-graph", "none"), "capture must be auto, cuda-graph or none"),
             (self.compile_losses in ("auto", True, False), "compile_losses must be 'auto', true or false"),
-            (self.compile_autotune in ("off", "gemm", "full"), "compile_autotune must be 'off', 'gemm' or 'full'"),
+            (self.compile_autotune in ("off", "table", "gemm", "full"),
+             "compile_autotune must be 'off', 'table', 'gemm' or 'full'"),
             (self.value.steps >= 0 and self.action_value.steps >= 0, "steps must be >= 0"),
             (self.log_interval >= 1, "log_interval must be >= 1"),
             (is_count(self.snapshot_interval), "snapshot_interval must be an integer >= 0 (0: no snapshots)"),
