@@ -574,3 +574,63 @@ def test_find_table_takes_the_first_directory_holding_the_capability(tmp_path, m
     monkeypatch.setattr(gemm_table, "capability_name", lambda device=None: "sm80")
     assert gemm_table.find_table(torch.device("cuda")) is None
     assert gemm_table.find_table(torch.device("cpu")) is None
+
+
+def test_a_table_reaches_inductors_lowering_of_forward_and_backward_matmuls(monkeypatch):
+    """Through Inductor itself, on the CPU: Inductor's lookup table serves CUDA devices only, so the device key is
+    faked and the BLAS kernel is what the table records; its matmuls, the backward's weight gradient included, then
+    take the table's kernel (one looked-up choice each) and the loss and gradient are unchanged."""
+    from torch._inductor import config as inductor_config
+    from torch._inductor.lookup_table import LookupTableChoices
+    from torch._inductor.virtualized import V
+
+    from yoeo_policies.algorithm import _compile_with_backward
+
+    monkeypatch.setattr(LookupTableChoices, "_get_device_key", staticmethod(lambda device: "cpu-test"))
+    _, table_class = gemm_table._choices_classes()
+
+    class Probe(table_class):
+        keys: list = []
+        looked_up: list = []
+
+        def _get_lookup_table(self):  # the inherited one answers {} without CUDA
+            return inductor_config.lookup_table.table or {}
+
+        def make_lookup_key(self, kernel_inputs, op_name, include_device=False):
+            key = super().make_lookup_key(kernel_inputs, op_name, include_device)
+            Probe.keys.append(key)
+            return key
+
+        def _create_lookup_choices(self, *args):
+            choices = super()._create_lookup_choices(*args)
+            Probe.looked_up.append(len(choices))
+            return choices
+
+    torch.manual_seed(0)
+    weight, x = torch.randn(7, 5, requires_grad=True), torch.randn(6, 7)
+    expected = torch.tanh(x @ weight).sum()
+    (expected_grad,) = torch.autograd.grad(expected, weight)
+    previous = V.choices
+    try:
+        V.set_choices_handler(Probe())
+        results = []
+        for table in ({"unrelated-key": [{"template_id": "aten::mm"}]}, None):
+            if table is None:  # the second compilation: every matmul key the first one met, with the BLAS kernel
+                table = {key: [{"template_id": "aten::mm"}] for key in Probe.keys}
+            Probe.looked_up.clear()
+            torch._dynamo.reset()
+            weight.grad = None
+            loss = _compile_with_backward(lambda inputs: torch.tanh(inputs @ weight).sum(),
+                                          gemm_table.table_compile_options(table))
+            with inductor_config.patch(force_disable_caches=True, max_autotune_gemm_backends="ATEN"):
+                value = loss(x)
+                value.backward()
+            results.append((list(Probe.looked_up), float(value), weight.grad.clone()))
+    finally:
+        V.set_choices_handler(previous)
+    (missed, first_value, first_grad), (hits, second_value, second_grad) = results
+    assert missed == []  # no key of the first table matched
+    assert hits == [1, 1]  # the forward matmul and the weight gradient, one choice each
+    for value, grad in ((first_value, first_grad), (second_value, second_grad)):
+        assert value == pytest.approx(float(expected), rel=1e-5)
+        torch.testing.assert_close(grad, expected_grad)
