@@ -149,3 +149,24 @@ def test_the_trainer_compiles_the_losses_with_the_configured_autotuning(monkeypa
     with pytest.raises(ValueError, match="compile_autotune"):
         YOEOConfig(compile_autotune="on")  # type: ignore[arg-type]
     assert YOEOConfig().compile_autotune == "table"  # the shipped gemm table where one fits the GPU
+
+
+def test_the_run_records_the_gemm_table_it_compiles_with(monkeypatch, tmp_path):
+    from yoeo_policies import gemm_table
+    from yoeo_policies.algorithm import YOEOLearner
+
+    entries = {"k+bmm": [{"template_id": "triton::bmm", "BLOCK_M": 64}]}
+    table = gemm_table.write_table({"format": gemm_table.TABLE_FORMAT, "capability": "sm90", "torch": "2.11.0",
+                                    "entries": entries, "entries_sha256": gemm_table.entries_sha256(entries)},
+                                   tmp_path / "tables" / "sm90.json")
+    monkeypatch.setattr(YOEOLearner, "compile_losses", lambda self, autotune="off": None)
+    monkeypatch.setattr(gemm_table, "find_table", lambda device: table)
+    records = {}
+    for mode in ("table", "off"):
+        train(contextual_bandit_dataset(num_samples=200, seed=0),
+              tiny_config(2, compile_losses=True, compile_autotune=mode), device="cpu", progress=False,
+              out_dir=tmp_path / mode)
+        records[mode] = json.loads((tmp_path / mode / "train_config.json").read_text())["gemm_table"]
+    assert records["table"] == {"file": "sm90.json", "capability": "sm90", "torch": "2.11.0",
+                                "entries_sha256": gemm_table.entries_sha256(entries), "complete": None}
+    assert records["off"] is None

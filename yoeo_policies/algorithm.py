@@ -96,7 +96,7 @@ class YOEOLearner(nn.Module):
         self._compiled_updates = False
         self._capturable = False
         self._ema = _ema_update
-        self.gemm_table: str | None = None  # the gemm table file the compiled losses use (compile_losses)
+        self.gemm_table: str | None = None  # file name of the gemm table the compiled losses use (compile_losses)
         # Y levels of the stage-2 step (target median, tau_1, tau_2), kept on the module's device so that a
         # captured step makes no host-to-device copy.
         levels = torch.tensor([qc.target_quantile, qc.actor_quantile, qc.uniform_quantile])
@@ -127,7 +127,7 @@ class YOEOLearner(nn.Module):
             if path is not None:
                 options.update(gemm_table.table_compile_options(gemm_table.read_table(path)["entries"]))
                 gemm_table.install_table_choices()
-                self.gemm_table = str(path)
+                self.gemm_table = path.name
         elif autotune == "gemm":
             options.update({"max_autotune_gemm": True})
         elif autotune == "full":

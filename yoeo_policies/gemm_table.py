@@ -128,6 +128,16 @@ def find_table(device: torch.device) -> Path | None:
     return next((directory / name for directory in table_dirs() if (directory / name).is_file()), None)
 
 
+def describe_table(path: Path | None) -> dict[str, Any] | None:
+    """What a run records of the table it compiled with: file name, compute capability, torch version and the
+    entries' sha256 (``None`` for no table)."""
+    if path is None:
+        return None
+    document = read_table(path)
+    return {"file": path.name, "capability": document.get("capability"), "torch": document.get("torch"),
+            "entries_sha256": document["entries_sha256"], "complete": document.get("complete")}
+
+
 def json_params(params: dict[str, Any]) -> dict[str, Any]:
     """The JSON-representable entries of a template's kwargs (ints, floats, bools, strings, None).
 

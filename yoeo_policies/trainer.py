@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from . import diagnostics
+from . import diagnostics, gemm_table
 from ._io import atomic_write_json, atomic_write_text
 from .algorithm import YOEOLearner
 from .capture import CapturedStep, StepFn, should_capture
@@ -634,6 +634,9 @@ class YOEORun(StagedRun):
                 "yoeo": config.to_dict(), "dataset_id": dataset.dataset_id, "env_id": self.env_id,
                 "device": str(self.device), "dataset_sha256": self.identity["dataset_sha256"],
                 "compiled_losses": compiled_losses,
+                "gemm_table": gemm_table.describe_table(
+                    gemm_table.find_table(self.device) if compiled_losses and config.compile_autotune == "table"
+                    else None),
             })
         seed_everything(config.seed)
         device = self.device
