@@ -634,3 +634,60 @@ def test_a_table_reaches_inductors_lowering_of_forward_and_backward_matmuls(monk
     for value, grad in ((first_value, first_grad), (second_value, second_grad)):
         assert value == pytest.approx(float(expected), rel=1e-5)
         torch.testing.assert_close(grad, expected_grad)
+
+
+# ------------------------------------------------------------------ recording the training step, and the CLI
+
+
+def test_shape_dataset_has_the_sizes_and_valid_episode_ends():
+    from yoeo_policies.gemm_recording import shape_dataset
+
+    dataset = shape_dataset(11, 3, transitions=2_500, seed=1)
+    assert (dataset.obs_dim, dataset.act_dim) == (11, 3)
+    assert sum(len(episode.actions) for episode in dataset.episodes) == 2_500
+    for episode in dataset.episodes:
+        ends = episode.terminations | episode.truncations
+        assert ends[-1] and not ends[:-1].any() and not (episode.terminations & episode.truncations).any()
+    with pytest.raises(ValueError, match="obs_dim, act_dim and transitions must be >= 1"):
+        shape_dataset(0, 3)
+
+
+def test_recording_refuses_a_cpu_device(capsys):
+    from yoeo_policies.cli import main
+
+    assert main(["gemm-table", "record", "--device", "cpu"]) == 2
+    assert "recorded on a CUDA device" in capsys.readouterr().err
+
+
+def test_gemm_table_show_summarises_a_table_file(tmp_path, capsys):
+    from yoeo_policies.cli import main
+
+    entries = sample_entries()
+    document = {**document_for(entries), "device_name": "NVIDIA H200", "torch": "2.11.0", "complete": False}
+    path = gemm_table.write_table(document, tmp_path / "sm90.json")
+    assert main(["gemm-table", "show", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "sm90 table from NVIDIA H200, torch 2.11.0" in out and "2 matmuls" in out and "incomplete" in out
+    assert "| triton::mm | 1 |" in out and "| aten::addmm | 1 |" in out
+    (tmp_path / "bad.json").write_text("{}")
+    assert main(["gemm-table", "show", str(tmp_path / "bad.json")]) == 2
+    assert "format" in capsys.readouterr().err
+
+
+def test_gemm_table_show_says_which_table_this_gpu_uses(tmp_path, monkeypatch, capsys):
+    from yoeo_policies.cli import main
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert main(["gemm-table", "show"]) == 0
+    assert "no CUDA device here" in capsys.readouterr().out
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(gemm_table, "capability_name", lambda device=None: "sm80")
+    monkeypatch.setattr(gemm_table, "find_table", lambda device: None)
+    assert main(["gemm-table", "show"]) == 0
+    assert "no gemm table for sm80" in capsys.readouterr().out
+    path = gemm_table.write_table(document_for(sample_entries(), "sm80"), tmp_path / "sm80.json")
+    monkeypatch.setattr(gemm_table, "find_table", lambda device: path)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "NVIDIA A100")
+    assert main(["gemm-table", "show"]) == 0
+    out = capsys.readouterr().out
+    assert f"this GPU (NVIDIA A100) uses {path}" in out and "2 matmuls" in out

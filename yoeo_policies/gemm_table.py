@@ -9,7 +9,7 @@ kernel, as without autotuning.
 
 Tables are JSON (no pickle) files, one per CUDA compute capability (``sm90.json``), with the sha256 of their entries:
 shipped in ``yoeo_policies/gemm_tables/``, or your own in a directory named by ``$YOEO_GEMM_TABLE_DIR``.
-``bench/record_gemm_table.py`` records one on a GPU.
+``yoeo gemm-table record`` (:mod:`yoeo_policies.gemm_recording`) records one on a GPU.
 """
 
 from __future__ import annotations

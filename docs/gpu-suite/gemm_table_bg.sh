@@ -1,4 +1,4 @@
-# Record this GPU's gemm table in the background (bench/record_gemm_table.py: 6-8 min, longer than a call), then
+# Record this GPU's gemm table in the background (yoeo gemm-table record: 6-8 min, longer than a call), then
 # profile the training step with it and without (`--autotune table off`) on empty Inductor and Triton caches.
 # The table is saved after every matmul, so a machine lost mid-way leaves what was recorded; carry it back as
 # GEMM_TABLE=path (relative to the carried tree) and the recording continues from it. Run after carry_call.sh:
@@ -15,7 +15,7 @@ fi
 pgrep -f "[r]ecord_gemm_table.py|[p]rofile_training_step.py" > /dev/null && { echo "already running"; exit 0; }
 [ -n "$GEMM_TABLE" ] && cp "$GEMM_TABLE" /tmp/gemm/sm90.json
 setsid nohup bash -c "TORCHINDUCTOR_CACHE_DIR=/tmp/gemm/inductor TRITON_CACHE_DIR=/tmp/gemm/triton \
-    python3 bench/record_gemm_table.py --out /tmp/gemm/sm90.json > /tmp/gemm/record.txt 2>&1 \
+    python3 -m yoeo_policies.cli gemm-table record --out /tmp/gemm/sm90.json > /tmp/gemm/record.txt 2>&1 \
   && cp /tmp/gemm/sm90.json yoeo_policies/gemm_tables/ \
   && TORCHINDUCTOR_CACHE_DIR=/tmp/gemm/inductor2 TRITON_CACHE_DIR=/tmp/gemm/triton2 \
     python3 bench/profile_training_step.py --tf32 on --autotune table off --json /tmp/gemm/prof.json \
