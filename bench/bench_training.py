@@ -18,32 +18,22 @@ import json
 import math
 import time
 
-import numpy as np
 import torch
 from torch import nn
 
 from yoeo_policies.algorithm import YOEOLearner
 from yoeo_policies.capture import CapturedStep
 from yoeo_policies.config import YOEOConfig
-from yoeo_policies.data.episodes import Episode, EpisodeDataset
+from yoeo_policies.data.episodes import EpisodeDataset
 from yoeo_policies.data.nstep import NStepSampler
+from yoeo_policies.gemm_recording import shape_dataset
 from yoeo_policies.steps import training_step
 from yoeo_policies.trainer import cuda_matmul_tf32
 
 
 def random_dataset(obs_dim: int, act_dim: int, transitions: int, seed: int = 0) -> EpisodeDataset:
-    rng = np.random.default_rng(seed)
-    episodes, left = [], transitions
-    while left > 0:
-        length = min(left, int(rng.integers(50, 1000)))
-        terminal = bool(rng.random() < 0.5)
-        episodes.append(Episode(
-            rng.standard_normal((length + 1, obs_dim)).cumsum(0) * 0.05,
-            rng.uniform(-1, 1, (length, act_dim)), rng.standard_normal(length),
-            np.eye(1, length, length - 1, dtype=bool)[0] & terminal,
-            np.eye(1, length, length - 1, dtype=bool)[0] & (not terminal)))
-        left -= length
-    return EpisodeDataset(episodes, dataset_id="bench-random")
+    """Random data of the given sizes (only the shapes matter for timing)."""
+    return shape_dataset(obs_dim, act_dim, transitions, seed)
 
 
 # ---------------------------------------------------------------- the straightforward baseline
