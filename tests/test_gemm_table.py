@@ -691,3 +691,23 @@ def test_gemm_table_show_says_which_table_this_gpu_uses(tmp_path, monkeypatch, c
     assert main(["gemm-table", "show"]) == 0
     out = capsys.readouterr().out
     assert f"this GPU (NVIDIA A100) uses {path}" in out and "2 matmuls" in out
+
+
+def test_a_torch_without_inductor_lookup_tables_compiles_as_off(tmp_path, monkeypatch):
+    this_torch = gemm_table.lookup_supported
+    table = gemm_table.write_table(document_for(sample_entries()), tmp_path / "sm90.json")
+    monkeypatch.setattr(gemm_table, "find_table", lambda device: table)
+    learner = YOEOLearner(3, 2, YOEOConfig())
+    monkeypatch.setattr(gemm_table, "lookup_supported", lambda: False)
+    learner.compile_losses(autotune="table")
+    assert learner.gemm_table is None
+    monkeypatch.setattr(gemm_table, "lookup_supported", lambda: True)
+    from torch._inductor.virtualized import V
+
+    previous = V.choices
+    try:
+        learner.compile_losses(autotune="table")  # installs the table choices in this thread
+    finally:
+        V.set_choices_handler(previous)
+    assert learner.gemm_table == "sm90.json"
+    assert this_torch() is True  # torch 2.13 has both

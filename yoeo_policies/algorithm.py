@@ -70,6 +70,8 @@ def _compile_with_backward(fn: Callable[..., Any], options: dict[str, object]) -
     apply there.
     """
     compiled = torch.compile(fn, dynamic=False, options=options)
+    if not hasattr(torch._functorch.config, "force_non_lazy_backward_lowering"):  # older torch: lazy backward
+        return compiled
 
     @functools.wraps(fn)
     def call(*args: Any, **kwargs: Any) -> Any:
@@ -123,7 +125,7 @@ class YOEOLearner(nn.Module):
         self.gemm_table = None
         if autotune == "table":
             device = next(self.parameters()).device
-            path = gemm_table.find_table(device)
+            path = gemm_table.find_table(device) if gemm_table.lookup_supported() else None
             if path is not None:
                 options.update(gemm_table.table_compile_options(gemm_table.read_table(path)["entries"]))
                 gemm_table.install_table_choices()

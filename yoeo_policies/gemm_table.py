@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
+import importlib.util
 import json
 import math
 import numbers
@@ -136,6 +137,15 @@ def describe_table(path: Path | None) -> dict[str, Any] | None:
     document = read_table(path)
     return {"file": path.name, "capability": document.get("capability"), "torch": document.get("torch"),
             "entries_sha256": document["entries_sha256"], "complete": document.get("complete")}
+
+
+@functools.cache
+def lookup_supported() -> bool:
+    """Whether this torch has what the tables need: Inductor's lookup-table choices (torch >= 2.10) and compiling a
+    backward graph with its forward. Where it does not, ``compile_autotune="table"`` compiles as ``"off"``."""
+    if importlib.util.find_spec("torch._inductor.lookup_table") is None:
+        return False
+    return hasattr(torch._functorch.config, "force_non_lazy_backward_lowering")
 
 
 def json_params(params: dict[str, Any]) -> dict[str, Any]:
