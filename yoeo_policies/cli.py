@@ -16,8 +16,9 @@ from .checkpoint import CheckpointError
 from .config import YOEOConfig
 
 #: Modules that contribute sub-commands; each defines ``add_commands(subparsers) -> None``.
-_COMMAND_MODULES: tuple[str, ...] = ("yoeo_policies.cli_registry", "yoeo_policies.cli_service", "yoeo_policies.cli_datasets",
-                                      "yoeo_policies.cli_online", "yoeo_policies.cli_suite", "yoeo_policies.cli_suite_eval",
+_COMMAND_MODULES: tuple[str, ...] = ("yoeo_policies.cli_registry", "yoeo_policies.cli_service",
+                                      "yoeo_policies.cli_datasets", "yoeo_policies.cli_online",
+                                      "yoeo_policies.cli_suite", "yoeo_policies.cli_suite_eval",
                                       "yoeo_policies.cli_gemm")
 
 

@@ -141,8 +141,9 @@ def describe_table(path: Path | None) -> dict[str, Any] | None:
 
 @functools.cache
 def lookup_supported() -> bool:
-    """Whether this torch has what the tables need: Inductor's lookup-table choices (torch 2.11 and 2.13 have them) and compiling a
-    backward graph with its forward. Where it does not, ``compile_autotune="table"`` compiles as ``"off"``."""
+    """Whether this torch has what the tables need: Inductor's lookup-table choices (torch 2.11 and 2.13 have
+    them) and compiling a backward graph with its forward. Where it does not, ``compile_autotune="table"``
+    compiles as ``"off"``."""
     if importlib.util.find_spec("torch._inductor.lookup_table") is None:
         return False
     return hasattr(torch._functorch.config, "force_non_lazy_backward_lowering")
