@@ -7,13 +7,13 @@
 [ -n "$GEMM_TABLE" ] && GEMM_TABLE=$(realpath "$GEMM_TABLE")
 cd /tmp/code && export PYTHONPATH=/tmp/site:/tmp/code PYTHONUNBUFFERED=1 && mkdir -p /tmp/gemm yoeo_policies/gemm_tables
 if [ "$1" = poll ]; then
-  echo "recorded matmuls: $(grep -c '^AUTOTUNE' /tmp/gemm/record.txt 2>/dev/null)"; grep -E "^stage|^continuing|^gemm table" /tmp/gemm/*.txt
+  echo "autotuned matmuls: $(grep -c '^AUTOTUNE' /tmp/gemm/record.txt 2>/dev/null)"; grep -E "^stage|^continuing|^recording|table from" /tmp/gemm/*.txt
   grep -E "^\|" /tmp/gemm/prof.txt 2>/dev/null; cp /tmp/gemm/sm90.json /tmp/gemm/*.txt /tmp/gemm/prof.json "$OUT"/ 2>/dev/null
-  pgrep -f "[r]ecord_gemm_table.py|[p]rofile_training_step.py" > /dev/null && echo running || echo finished; date +%T
+  pgrep -f "[g]emm-table record|[p]rofile_training_step.py" > /dev/null && echo running || echo finished; date +%T
   exit 0
 fi
-pgrep -f "[r]ecord_gemm_table.py|[p]rofile_training_step.py" > /dev/null && { echo "already running"; exit 0; }
-[ -n "$GEMM_TABLE" ] && cp "$GEMM_TABLE" /tmp/gemm/sm90.json
+pgrep -f "[g]emm-table record|[p]rofile_training_step.py" > /dev/null && { echo "already running"; exit 0; }
+[ -n "$GEMM_TABLE" ] && [ ! -f /tmp/gemm/sm90.json ] && cp "$GEMM_TABLE" /tmp/gemm/sm90.json
 setsid nohup bash -c "TORCHINDUCTOR_CACHE_DIR=/tmp/gemm/inductor TRITON_CACHE_DIR=/tmp/gemm/triton \
     python3 -m yoeo_policies.cli gemm-table record --out /tmp/gemm/sm90.json > /tmp/gemm/record.txt 2>&1 \
   && cp /tmp/gemm/sm90.json yoeo_policies/gemm_tables/ \
