@@ -124,8 +124,7 @@ class YOEOLearner(nn.Module):
         options: dict[str, object] = {"fallback_random": True}
         self.gemm_table = None
         if autotune == "table":
-            device = next(self.parameters()).device
-            path = gemm_table.find_table(device) if gemm_table.lookup_supported() else None
+            path = gemm_table.table_for_compile(next(self.parameters()).device, autotune)
             if path is not None:
                 options.update(gemm_table.table_compile_options(gemm_table.read_table(path)["entries"]))
                 gemm_table.install_table_choices()

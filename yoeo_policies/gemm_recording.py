@@ -89,7 +89,8 @@ def record_training_step_table(
             dict(sorted(partial.items())), device, recorded_for=recorded_for, complete=False), path)
 
     document = gemm_table.record_table(compile_and_run, device, entries, save_partial,
-                                       recorded_for=recorded_for, complete=True, recording_s=seconds)
+                                       recorded_for=recorded_for, complete=True)
+    document["recording_s"] = seconds
     gemm_table.write_table(document, path)
     return document
 

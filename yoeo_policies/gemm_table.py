@@ -129,6 +129,12 @@ def find_table(device: torch.device) -> Path | None:
     return next((directory / name for directory in table_dirs() if (directory / name).is_file()), None)
 
 
+def table_for_compile(device: torch.device, autotune: str) -> Path | None:
+    """The table a compilation of the losses with ``compile_autotune=autotune`` on ``device`` uses: the
+    :func:`find_table` one for ``"table"`` where this torch supports tables (:func:`lookup_supported`), else none."""
+    return find_table(device) if autotune == "table" and lookup_supported() else None
+
+
 def describe_table(path: Path | None) -> dict[str, Any] | None:
     """What a run records of the table it compiled with: file name, compute capability, torch version and the
     entries' sha256 (``None`` for no table)."""

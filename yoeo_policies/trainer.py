@@ -635,9 +635,7 @@ class YOEORun(StagedRun):
                 "device": str(self.device), "dataset_sha256": self.identity["dataset_sha256"],
                 "compiled_losses": compiled_losses,
                 "gemm_table": gemm_table.describe_table(
-                    gemm_table.find_table(self.device)
-                    if compiled_losses and config.compile_autotune == "table" and gemm_table.lookup_supported()
-                    else None),
+                    gemm_table.table_for_compile(self.device, config.compile_autotune) if compiled_losses else None),
             })
         seed_everything(config.seed)
         device = self.device
