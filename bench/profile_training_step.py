@@ -69,7 +69,7 @@ def main() -> None:
     parser.add_argument("--tf32", nargs="+", default=["off", "on"], choices=["off", "on"])
     parser.add_argument("--no-compile", action="store_true", help="profile the uncompiled losses")
     parser.add_argument("--autotune", nargs="+", default=["off"], choices=["off", "table", "gemm", "full"],
-                        help="compile the losses without Inductor's autotuning, with the shipped gemm table's matmul "
+                        help="compile the losses without Inductor's autotuning, with the gemm table's matmul "
                              "kernels (table), with its matmul autotuning (Triton templates with fused epilogues), "
                              "and/or with every kernel tuned (max_autotune)")
     parser.add_argument("--blas", nargs="+", default=["default"], choices=["default", "cublas", "cublaslt"],

@@ -375,7 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write a float16 policy snapshot every STEPS steps of the last stage (YOEO: stage 2) into "
                         "OUT/snapshots/, for learning curves (yoeo suite-curve); default none")
     p.add_argument("--compile-autotune", default=None, choices=["off", "table", "gemm", "full"],
-                   help="yoeo: matmul kernels of the compiled losses (default table: the shipped gemm table of this "
+                   help="yoeo: matmul kernels of the compiled losses (default table: the gemm table of this "
                         "GPU architecture, Triton matmuls with fused epilogues, no benchmarking; BLAS where it has "
                         "none); gemm: Inductor's autotuning (minutes of compilation); full: every kernel tuned; "
                         "off: BLAS only")

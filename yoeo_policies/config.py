@@ -90,9 +90,10 @@ class YOEOConfig:
     nonparametric: NonParametricConfig = field(default_factory=NonParametricConfig)
     capture: Literal["auto", "cuda-graph", "none"] = "auto"  # CUDA-graph the training step on CUDA
     compile_losses: bool | Literal["auto"] = "auto"  # torch.compile the losses; "auto": on CUDA (faster there)
-    # matmul kernels of the compiled losses: "table" those recorded in the shipped gemm table of this GPU
-    # architecture (Triton matmuls with fused epilogues, no benchmarking; BLAS where the table has none or on the
-    # CPU), "gemm" Inductor's autotuning (minutes of compilation), "full" every kernel tuned, "off" BLAS only
+    # matmul kernels of the compiled losses: "table" those recorded in the gemm table of this GPU architecture
+    # ($YOEO_GEMM_TABLE_DIR, then the shipped tables; Triton matmuls with fused epilogues, no benchmarking; BLAS
+    # where the table has none or on the CPU), "gemm" Inductor's autotuning (minutes of compilation), "full" every
+    # kernel tuned, "off" BLAS only
     compile_autotune: Literal["off", "table", "gemm", "full"] = "table"
     tf32: bool = True  # CUDA float32 matmuls on TF32 tensor cores, as TensorFlow (the authors') does by default
     weight_grad_splits: int = 1  # row blocks of the ensembles' weight-gradient matmuls (GPU occupancy; same maths)

@@ -57,7 +57,7 @@ def record_training_step_table(
     ``out``: the table file (default: ``sm<capability>.json`` in the first :func:`~gemm_table.table_dirs` entry,
     i.e. ``$YOEO_GEMM_TABLE_DIR`` where set, else the package's table directory). An existing valid table there is
     continued: its matmuls are not autotuned again. Returns the complete document, also written to ``out``.
-    Takes minutes (6-8 on an H100 or H200 from an empty table).
+    Takes minutes: from an empty table on an H200, a recording stopped at 420 s had not finished stage 2.
     """
     device = torch.device(device)
     if device.type != "cuda":

@@ -1,4 +1,4 @@
-# Record this GPU's gemm table in the background (yoeo gemm-table record: 6-8 min, longer than a call), then
+# Record this GPU's gemm table in the background (yoeo gemm-table record: over 420 s on an H200 from an empty table, longer than a call), then
 # profile the training step with it and without (`--autotune table off`) on empty Inductor and Triton caches.
 # The table is saved after every matmul, so a machine lost mid-way leaves what was recorded; carry it back as
 # GEMM_TABLE=path (relative to the carried tree) and the recording continues from it. Run after carry_call.sh:
