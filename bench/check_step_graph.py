@@ -42,6 +42,15 @@ def _restore(env: WarpBatchEnv, snap: dict) -> None:
     env.obs.copy_(snap["obs"])
 
 
+def _leaves(tree: dict):
+    """The tensors of a nested observation dict, in its key order."""
+    for value in tree.values():
+        if isinstance(value, dict):
+            yield from _leaves(value)
+        else:
+            yield value
+
+
 def _outputs(out) -> dict[str, torch.Tensor]:
     tensors = {name: getattr(out, name).double().clone() for name in FIELDS}
     if out.obs_dict is not None:

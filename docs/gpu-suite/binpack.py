@@ -1,5 +1,5 @@
 """Spread pack parts over .carry/cN/<dataset>/ (hard links), first bin smaller (shares a call with wheel part 4)."""
-import json, os, shutil, sys
+import os, shutil, sys
 from pathlib import Path
 repo = Path(__file__).resolve().parents[2]; packs = Path(sys.argv[3] if len(sys.argv) > 3 else "/tmp/packs")
 order = sys.argv[1].split(",")

@@ -3,7 +3,7 @@
     python launch.py calib DS1,DS2,...            -> /tmp/calib.json  (20 runs: each DS x {yoeo, bc} x seeds)
     python launch.py real DS1,... WINDOW_S        -> /tmp/suite (steps sized so that the suite ends in WINDOW_S)
 """
-import csv, json, math, statistics, subprocess, sys, time
+import csv, json, statistics, subprocess, sys, time
 from pathlib import Path
 
 PY = [sys.executable, "-m", "yoeo_policies.cli"]

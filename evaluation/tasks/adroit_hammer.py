@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from evaluation.tasks.adroit_common import AdroitTask, bonus, np_norm3, quat2euler
-from evaluation.tasks.base import Sim, TaskState, WarpSizes
+from evaluation.tasks.base import Sim, TaskState
 
 __all__ = ["AdroitHandHammer"]
 
