@@ -189,7 +189,8 @@ def test_compiled_losses_give_the_eager_updates():
                               learner.value_target.head.layers[1].weight.detach().clone()]))
     np.testing.assert_allclose(runs[1][0], runs[0][0], rtol=1e-5)
     for compiled, eager in zip(runs[1][1], runs[0][1]):
-        torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-6)
+        # Adam divides by sqrt(v): a gradient near zero turns float reordering into up to 1e-6 of weight
+        torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
     assert runs[0][1][0].abs().sum() > 0
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from evaluation.tasks.adroit_common import build_warp_model, np_dot3
+from evaluation.tasks.adroit_common import build_warp_model, np_dot3, np_norm3
 from evaluation.tasks.base import numpy_sum
 from evaluation.tasks.adroit_door import AdroitHandDoor
 from evaluation.tasks.adroit_hammer import AdroitHandHammer
@@ -20,9 +20,10 @@ from evaluation.tasks.base import ResetSample, Sim
 gym.register_envs(gymnasium_robotics)
 
 TASKS = [AdroitHandDoor, AdroitHandHammer, AdroitHandPen, AdroitHandRelocate]
-# Hammer: quat2euler's atan2 (libm vs torch) and the BLAS-ordered ||qvel|| may differ by an ulp.
+# Hammer: quat2euler's atan2 (libm vs torch) and the BLAS-ordered ||qvel|| may differ by an ulp. Rewards: NumPy's
+# norms and dots of 3-vectors go through OpenBLAS's ddot, whose summation order depends on the CPU's kernel.
 OBS_ATOL = {AdroitHandHammer: 1e-15}
-REWARD_ATOL = {AdroitHandHammer: 1e-14}
+REWARD_ATOL = 1e-14
 
 
 def _state(task, sample: ResetSample, sim: Sim):
@@ -51,7 +52,7 @@ def test_formulas_match_gym(task_cls, reward_type: str) -> None:
     assert task.obs_dim == env.observation_space.shape[0]
     assert task.max_episode_steps == env.spec.max_episode_steps == 200
     rng = np.random.default_rng(1)
-    obs_atol, rew_atol = OBS_ATOL.get(task_cls, 0.0), REWARD_ATOL.get(task_cls, 0.0)
+    obs_atol, rew_atol = OBS_ATOL.get(task_cls, 0.0), REWARD_ATOL
     persistent = np.random.default_rng(999)
     for episode, seed in enumerate([3, 4, None]):
         # the last episode resets without a seed: both generators just continue
@@ -86,7 +87,11 @@ def test_helpers_match_numpy() -> None:
         np.testing.assert_array_equal(numpy_sum(torch.from_numpy(x)).numpy(), ref)
     a, b = rng.normal(size=(500, 3)), rng.normal(size=(500, 3))
     ref = np.array([np.dot(u, v) for u, v in zip(a, b)])
-    np.testing.assert_array_equal(np_dot3(torch.from_numpy(a), torch.from_numpy(b)).numpy(), ref)
+    # any summation order of three products is within 2 eps of their absolute sum (cancellation makes ulps unfair)
+    dots = np_dot3(torch.from_numpy(a), torch.from_numpy(b)).numpy()
+    assert np.all(np.abs(dots - ref) <= 2 * np.finfo(np.float64).eps * np.abs(a * b).sum(axis=1))
+    norms = np.array([np.linalg.norm(u) for u in a])
+    np.testing.assert_array_max_ulp(np_norm3(torch.from_numpy(a)).numpy(), norms, maxulp=2)
 
 
 @pytest.mark.parametrize("task_cls", TASKS, ids=lambda c: c.__name__)

@@ -329,13 +329,18 @@ def bonus(condition: torch.Tensor, value: float, like: torch.Tensor) -> torch.Te
     return torch.where(condition, zero + value, zero)
 
 def np_norm3(x: torch.Tensor) -> torch.Tensor:
-    """Norm over the last dim; for 3-vectors bit-equal to ``np.linalg.norm`` (checked on x86 CPU)."""
+    """Norm over the last dim, ``np.linalg.norm`` of 3-vectors to an ulp or two.
+
+    NumPy takes ``sqrt(x.dot(x))`` through OpenBLAS's ``ddot``, whose summation order (fused or not) depends on
+    the CPU's kernel, so neither this nor any fixed order is bit-equal to NumPy on every x86 CPU.
+    """
     return torch.linalg.vector_norm(x, dim=-1)
 
 def np_dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``np.dot`` of 3-vectors in BLAS ``ddot`` order, ``fma(a2, b2, fma(a1, b1, a0*b0))``.
+    """``np.dot`` of 3-vectors, ``fma(a2, b2, fma(a1, b1, a0*b0))``, to an ulp or two.
 
-    ``torch.addcmul`` is fused on x86 CPUs (AVX2/AVX-512) and on CUDA, matching OpenBLAS bit for bit.
+    That is OpenBLAS's ``ddot`` order where its kernel fuses (seen on AVX-512 CPUs); other kernels sum the
+    unfused products (seen on an AVX2-only CPU), so NumPy's last bit depends on the CPU.
     """
     s = a[..., 0] * b[..., 0]
     s = torch.addcmul(s, a[..., 1], b[..., 1])
