@@ -519,6 +519,7 @@ def test_shipped_table_is_valid_and_named_for_its_capability(path):
     assert document["format"] == gemm_table.TABLE_FORMAT
     assert document["capability"] == path.stem
     assert document["entries"]
+    assert document["complete"] is True, f"{path.name} is a recording cut short: finish it before shipping it"
 
 
 def test_compiled_losses_lower_their_backward_with_the_forward():
