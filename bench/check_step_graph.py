@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from evaluation.tasks import get_task  # noqa: E402
 from evaluation.warp_env import WarpBatchEnv  # noqa: E402
+from yoeo_policies.policies import _leaves  # noqa: E402
 
 FIELDS = ("obs", "reward", "terminated", "truncated", "success", "nonfinite", "overflow")
 
@@ -40,15 +41,6 @@ def _restore(env: WarpBatchEnv, snap: dict) -> None:
         value.copy_(snap["state"][key])
     env.t.copy_(snap["t"])
     env.obs.copy_(snap["obs"])
-
-
-def _leaves(tree: dict):
-    """The tensors of a nested observation dict, in its key order."""
-    for value in tree.values():
-        if isinstance(value, dict):
-            yield from _leaves(value)
-        else:
-            yield value
 
 
 def _outputs(out) -> dict[str, torch.Tensor]:

@@ -24,7 +24,24 @@ LAYOUTS = {"auto": mujoco.mjtJacobian.mjJAC_AUTO, "dense": mujoco.mjtJacobian.mj
 CHECKED_STEPS = 30
 
 
-def time_layout(task_id: str, layout: str, nworld: int, steps: int, device: str) -> dict:
+def random_controls(task_id: str, nworld: int, steps: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Uniform controls for the checked and timed steps, and MuJoCo C's qpos along world 0's first 30 of them."""
+    task = get_task(task_id)
+    reference = task.warp_mj_model()
+    rng = np.random.default_rng(0)
+    low, high = reference.actuator_ctrlrange[:, 0], reference.actuator_ctrlrange[:, 1]
+    ctrl = rng.uniform(low, high, size=(CHECKED_STEPS + steps, nworld, reference.nu)).astype(np.float32)
+    data_c = mujoco.MjData(reference)
+    mujoco.mj_forward(reference, data_c)
+    qpos_c = []
+    for t in range(CHECKED_STEPS):
+        data_c.ctrl[:] = ctrl[t, 0]
+        mujoco.mj_step(reference, data_c, task.frame_skip)
+        qpos_c.append(data_c.qpos.copy())
+    return ctrl, qpos_c
+
+
+def time_layout(task_id: str, layout: str, ctrl: np.ndarray, qpos_c: list[np.ndarray], device: str) -> dict:
     """One row: compile + capture seconds, ms per env step, and the largest qpos gap to MuJoCo C over 30 steps."""
     import warp as wp
     import mujoco_warp as mjw
@@ -33,18 +50,7 @@ def time_layout(task_id: str, layout: str, nworld: int, steps: int, device: str)
     mjm = task.warp_mj_model()
     mjm.opt.jacobian = LAYOUTS[layout]
     frame_skip = task.frame_skip
-    rng = np.random.default_rng(0)
-    low, high = mjm.actuator_ctrlrange[:, 0], mjm.actuator_ctrlrange[:, 1]
-    ctrl = rng.uniform(low, high, size=(CHECKED_STEPS + steps, nworld, mjm.nu)).astype(np.float32)
-
-    reference = task.warp_mj_model()
-    data_c = mujoco.MjData(reference)
-    mujoco.mj_forward(reference, data_c)
-    qpos_c = []
-    for t in range(CHECKED_STEPS):
-        data_c.ctrl[:] = ctrl[t, 0]
-        mujoco.mj_step(reference, data_c, frame_skip)
-        qpos_c.append(data_c.qpos.copy())
+    nworld, steps = ctrl.shape[1], ctrl.shape[0] - CHECKED_STEPS
 
     with wp.ScopedDevice(device):
         t0 = time.perf_counter()
@@ -106,8 +112,9 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for task_id in args.tasks:
         for nworld in args.worlds:
+            ctrl, qpos_c = random_controls(task_id, nworld, args.steps)
             for layout in args.layouts:
-                row = time_layout(task_id, layout, nworld, args.steps, device)
+                row = time_layout(task_id, layout, ctrl, qpos_c, device)
                 rows.append(row)
                 print(f"| {task_id} | {layout} | {row['sparse']} | {nworld} | {row['compile_s']} | "
                       f"{row['ms_per_env_step']} | {row['max_qpos_gap_to_c']:.1e} |", flush=True)
