@@ -1,0 +1,148 @@
+"""Where a batched env step's physics time goes on MuJoCo Warp: its kernels at rest and along a policy's episodes.
+
+The physics of a step (``frame_skip`` substeps, one captured graph) is profiled with the torch profiler at the reset
+state with zero controls, and again after a shipped policy has driven every world for ``--steps`` env steps (the
+Adroit hands then grasp: more contacts, more solver work). It prints, for each state, the kernel time per env step
+and the costliest kernels, and groups them by MuJoCo Warp stage (collision, constraint, solver, no-slip, smooth
+dynamics, other) so that the stage that grows under the policy shows. Each state is also timed once with the no-slip
+iterations set to 0 (graph recaptured), so that the no-slip solve's share of the wall time is measured, not inferred
+from kernel names. Needs a CUDA device.
+
+    python bench/profile_physics.py --tasks AdroitHandRelocate-v1 --worlds 400 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+from bench_evaluation import shipped_policies
+from evaluation.tasks import get_task
+from evaluation.warp_env import WarpBatchEnv
+
+STAGES = (("noslip", "no-slip"), ("solver", "solver"), ("linesearch", "solver"), ("collision", "collision"),
+          ("broadphase", "collision"), ("narrowphase", "collision"), ("convex", "collision"),
+          ("primitive", "collision"), ("constraint", "constraint"), ("efc", "constraint"), ("smooth", "smooth"),
+          ("crb", "smooth"), ("factor", "smooth"), ("com", "smooth"), ("kinematics", "smooth"), ("rne", "smooth"),
+          ("passive", "smooth"), ("sensor", "sensor"), ("euler", "integrator"), ("implicit", "integrator"))
+
+
+def stage_of(kernel: str) -> str:
+    """The MuJoCo Warp stage a kernel's name points to (``other`` where none matches)."""
+    lowered = kernel.lower()
+    for marker, stage in STAGES:
+        if marker in lowered:
+            return stage
+    return "other"
+
+
+def kernel_profile(env: WarpBatchEnv, calls: int) -> tuple[float, list[tuple[str, float, int]]]:
+    """Profile ``calls`` physics launches; returns (kernel us per env step, every kernel as (name, us per env step,
+    launches per env step), costliest first)."""
+    per_name: dict[str, list[float]] = defaultdict(list)
+    with env.stream_scope():
+        env.synchronize()
+        with profile(activities=[ProfilerActivity.CUDA]) as prof:
+            for _ in range(calls):
+                env._physics()
+            env.synchronize()
+    for event in prof.events():
+        if event.device_type == torch.autograd.DeviceType.CUDA and event.device_time > 0:
+            per_name[event.name].append(event.device_time)
+    rows = sorted(((name, sum(v) / calls, len(v) // calls) for name, v in per_name.items()), key=lambda r: -r[1])
+    return sum(r[1] for r in rows), rows
+
+
+def wall_ms(env: WarpBatchEnv, calls: int) -> float:
+    """Wall ms per physics launch (the state advances; controls stay as they are)."""
+    with env.stream_scope():
+        env._physics()
+        env.synchronize()
+        began = time.perf_counter()
+        for _ in range(calls):
+            env._physics()
+        env.synchronize()
+    return (time.perf_counter() - began) / calls * 1e3
+
+
+def saved_state(env: WarpBatchEnv) -> dict[str, torch.Tensor]:
+    return {name: view.clone() for name, view in env._state_views.items()}
+
+
+def restore(env: WarpBatchEnv, state: dict[str, torch.Tensor]) -> None:
+    with env.stream_scope():
+        for name, value in state.items():
+            env._state_views[name].copy_(value)
+        import mujoco_warp as mjw
+
+        mjw.forward(env.m, env.d)
+        env.synchronize()
+
+
+def measure(env: WarpBatchEnv, calls: int) -> dict:
+    """Kernel profile and wall time at the env's current state, then the wall time without the no-slip solve, each
+    from the same state."""
+    state = saved_state(env)
+    kernel_us, kernels = kernel_profile(env, calls)
+    restore(env, state)
+    with_noslip = wall_ms(env, calls)
+    iterations = env.m.opt.noslip_iterations
+    env.m.opt.noslip_iterations = 0
+    env._graph = env._capture()
+    restore(env, state)
+    without_noslip = wall_ms(env, calls)
+    env.m.opt.noslip_iterations = iterations
+    env._graph = env._capture()
+    restore(env, state)
+    stages: dict[str, float] = defaultdict(float)
+    for name, us, _ in kernels:
+        stages[stage_of(name)] += us
+    return {"kernel_us": kernel_us, "wall_ms": with_noslip, "wall_ms_without_noslip": without_noslip,
+            "noslip_iterations": iterations, "stages_us": dict(sorted(stages.items(), key=lambda kv: -kv[1])),
+            "kernels": kernels[:25]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=["AdroitHandRelocate-v1"])
+    parser.add_argument("--worlds", type=int, default=400)
+    parser.add_argument("--steps", type=int, default=60, help="policy steps before the second profile")
+    parser.add_argument("--policy", type=int, default=0, help="which of the task's shipped policies drives")
+    parser.add_argument("--calls", type=int, default=10, help="physics launches per profile and per timing")
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    if not torch.cuda.is_available():
+        raise SystemExit("profile_physics.py profiles CUDA kernels; it needs a CUDA device")
+    results = []
+    for name in args.tasks:
+        task = get_task(name)
+        policy = shipped_policies(task, "cuda")[args.policy]
+        env = WarpBatchEnv(task, args.worlds, device="cuda:0", step_graph=False)
+        obs = env.reset(seeds=0)
+        at_rest = measure(env, args.calls)
+        for _ in range(args.steps):
+            obs = env.step(torch.as_tensor(policy.act(obs), device=env.device)).obs
+        along = measure(env, args.calls)
+        results.append({"task": task.env_id, "worlds": args.worlds, "policy_steps": args.steps,
+                        "at_rest": at_rest, "under_policy": along})
+        for label, r in (("at rest", at_rest), (f"after {args.steps} policy steps", along)):
+            stages = ", ".join(f"{s} {us:.0f}" for s, us in r["stages_us"].items())
+            print(f"\n{task.env_id}, {args.worlds} worlds, {label}: {r['wall_ms']:.2f} ms per env step "
+                  f"({r['wall_ms_without_noslip']:.2f} without the no-slip solve), kernels {r['kernel_us']:.0f} us: "
+                  f"{stages}")
+            for kernel, us, n in r["kernels"][:12]:
+                print(f"  {us:8.1f} us  x{n:<4} {kernel[:110]}")
+        if args.json is not None:
+            tmp = args.json.with_suffix(args.json.suffix + ".tmp")
+            tmp.write_text(json.dumps({"device": torch.cuda.get_device_name(), "rows": results}, indent=2) + "\n")
+            tmp.replace(args.json)
+
+
+if __name__ == "__main__":
+    main()
