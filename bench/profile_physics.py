@@ -6,7 +6,9 @@ Adroit hands then grasp: more contacts, more solver work). It prints, for each s
 and the costliest kernels, and groups them by MuJoCo Warp stage (collision, constraint, solver, no-slip, smooth
 dynamics, other) so that the stage that grows under the policy shows. Each state is also timed once with the no-slip
 iterations set to 0 (graph recaptured), so that the no-slip solve's share of the wall time is measured, not inferred
-from kernel names. Needs a CUDA device.
+from kernel names. Then the states along the episodes are timed with the no-slip kernel launched in thread blocks of
+other sizes (``--noslip-block-dims``; MuJoCo Warp's ``Model.block_dim.noslip_solve``, 32 by default, one thread per
+world either way). Needs a CUDA device.
 
     python bench/profile_physics.py --tasks AdroitHandRelocate-v1 --worlds 400 --json out.json
 """
@@ -108,6 +110,27 @@ def measure(env: WarpBatchEnv, calls: int) -> dict:
             "kernels": kernels[:25]}
 
 
+def noslip_block_dims(env: WarpBatchEnv, dims: list[int], calls: int) -> list[dict]:
+    """Wall ms per env step with the no-slip kernel launched in thread blocks of each size in ``dims`` (one thread
+    per world either way, so the arithmetic is the same), each from the env's current state; and the largest qpos
+    difference after the timed launches against the first size's. The env is left as it was."""
+    state = saved_state(env)
+    original = env.m.block_dim.noslip_solve
+    rows, reference = [], None
+    for dim in dims:
+        env.m.block_dim.noslip_solve = dim
+        env._graph = env._capture()
+        restore(env, state)
+        ms = wall_ms(env, calls)
+        qpos = env._state_views["qpos"].clone()
+        reference = qpos if reference is None else reference
+        rows.append({"block_dim": dim, "wall_ms": ms, "qpos_max_diff": float((qpos - reference).abs().max())})
+    env.m.block_dim.noslip_solve = original
+    env._graph = env._capture()
+    restore(env, state)
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=["AdroitHandRelocate-v1"])
@@ -115,6 +138,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=60, help="policy steps before the second profile")
     parser.add_argument("--policy", type=int, default=0, help="which of the task's shipped policies drives")
     parser.add_argument("--calls", type=int, default=10, help="physics launches per profile and per timing")
+    parser.add_argument("--noslip-block-dims", type=int, nargs="*", default=[32, 8, 4, 2, 1],
+                        help="thread-block sizes of the no-slip kernel to time along the episodes (first: baseline)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     if not torch.cuda.is_available():
@@ -129,8 +154,9 @@ def main() -> None:
         for _ in range(args.steps):
             obs = env.step(torch.as_tensor(policy.act(obs), device=env.device)).obs
         along = measure(env, args.calls)
+        blocks = noslip_block_dims(env, args.noslip_block_dims, args.calls) if args.noslip_block_dims else []
         results.append({"task": task.env_id, "worlds": args.worlds, "policy_steps": args.steps,
-                        "at_rest": at_rest, "under_policy": along})
+                        "at_rest": at_rest, "under_policy": along, "noslip_block_dims": blocks})
         for label, r in (("at rest", at_rest), (f"after {args.steps} policy steps", along)):
             stages = ", ".join(f"{s} {us:.0f}" for s, us in r["stages_us"].items())
             print(f"\n{task.env_id}, {args.worlds} worlds, {label}: {r['wall_ms']:.2f} ms per env step "
@@ -138,6 +164,9 @@ def main() -> None:
                   f"{stages}")
             for kernel, us, n in r["kernels"][:12]:
                 print(f"  {us:8.1f} us  x{n:<4} {kernel[:110]}")
+        for row in blocks:
+            print(f"  no-slip kernel in blocks of {row['block_dim']:>3} threads: {row['wall_ms']:.2f} ms per env step, "
+                  f"qpos differs from the first by {row['qpos_max_diff']:.1e}")
         if args.json is not None:
             tmp = args.json.with_suffix(args.json.suffix + ".tmp")
             tmp.write_text(json.dumps({"device": torch.cuda.get_device_name(), "rows": results}, indent=2) + "\n")

@@ -357,5 +357,6 @@ def run_warp(
               "rollout_graph_error": rollout.rollout_graph_error, "fuse_ops": env.fuses_ops,
               "policy_calls_per_step": len(rollout.groups),
               "frame_skip": env.frame_skip,
-              "nconmax": env.sizes.nconmax, "njmax": env.sizes.njmax}
+              "nconmax": env.sizes.nconmax, "njmax": env.sizes.njmax,
+              "noslip_block_dim": env.m.block_dim.noslip_solve}
     return records, timing, config

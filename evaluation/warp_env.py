@@ -14,6 +14,8 @@ from evaluation.tasks.base import ResetSample, Sim, Task, TaskState, WarpSizes
 
 _T = TypeVar("_T")
 
+NOSLIP_BLOCK_DIM = 1
+"""Default threads per block of MuJoCo Warp's no-slip kernel (see :class:`WarpBatchEnv`)."""
 _STATE_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "time", "ctrl")
 """Data fields that carry a world from one step to the next (restored for frozen worlds)."""
 
@@ -113,6 +115,12 @@ class WarpBatchEnv:
             ops into a few kernels; the first step compiles (seconds per task and world count). Off by
             default until measured on a GPU (``bench/check_step_graph.py --fuse``); the results agree with
             the unfused step to float rounding, not bit for bit.
+        noslip_block_dim: threads per block of MuJoCo Warp's no-slip kernel (``Model.block_dim.noslip_solve``,
+            32 in MuJoCo Warp). The kernel runs one thread per world; in blocks of 1 each world gets a warp of its
+            own, which took the Adroit physics along trained policies' episodes from 136 to 39 ms per env step
+            at 400 worlds on an H100 (Relocate; ``bench/profile_physics.py``), the no-slip solve being 96% of it.
+            The arithmetic per world is the same; the results differ only as two runs of the same launch do
+            (MuJoCo Warp's float32 atomics). Only the tasks with a no-slip solve (the Adroit hands) are affected.
     """
 
     def __init__(
@@ -127,9 +135,12 @@ class WarpBatchEnv:
         dict_observations: bool = False,
         step_graph: bool | None = None,
         fuse_ops: bool = False,
+        noslip_block_dim: int = NOSLIP_BLOCK_DIM,
     ) -> None:
         if nworld < 1:
             raise ValueError(f"nworld must be >= 1, got {nworld}")
+        if isinstance(noslip_block_dim, bool) or not isinstance(noslip_block_dim, int) or noslip_block_dim < 1:
+            raise ValueError(f"noslip_block_dim must be an integer >= 1, got {noslip_block_dim!r}")
         if dict_observations and not task.has_dict_observation:
             raise ValueError(f"{task.label} has {type(task.env_observation_space).__name__} observations, "
                              "not a Dict: dict_observations needs a task like FrankaKitchen-v1")
@@ -155,6 +166,7 @@ class WarpBatchEnv:
             batch_sizes = {name: self.nworld for name in task.batched_model_fields}
             self.m = mjw.put_model(self.mjm, batch_sizes=batch_sizes or None)
             self.m.opt.warn_overflow = 0  # overflows are reported per episode instead of printed
+            self.m.block_dim.noslip_solve = noslip_block_dim
             if self.wp_device.is_cuda and deterministic:
                 self.m.opt.deterministic = mjw.DeterminismType.ALL
             self.d = mjw.make_data(self.mjm, nworld=self.nworld, nconmax=sizes.nconmax, njmax=sizes.njmax)

@@ -316,3 +316,17 @@ def test_fused_ops_compile_before_the_run_and_change_nothing() -> None:
     assert [r.length for r in records[0]] == [r.length for r in expected[0]]
     np.testing.assert_allclose([r.episode_return for r in records[0]], [r.episode_return for r in expected[0]],
                                rtol=1e-5)
+
+
+def test_noslip_kernel_block_size_is_set_on_the_warp_model_and_recorded() -> None:
+    from evaluation.warp_env import NOSLIP_BLOCK_DIM, WarpBatchEnv
+
+    task = get_task("hopper")
+    assert NOSLIP_BLOCK_DIM == 1  # one world per thread block (bench/profile_physics.py)
+    assert WarpBatchEnv(task, 1, device="cpu").m.block_dim.noslip_solve == 1
+    assert WarpBatchEnv(task, 1, device="cpu", noslip_block_dim=8).m.block_dim.noslip_solve == 8
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="noslip_block_dim must be an integer >= 1"):
+            WarpBatchEnv(task, 1, device="cpu", noslip_block_dim=bad)
+    result = evaluate(hopper_policy(), "hopper", episodes=1, backend="warp", max_episode_steps=3, **FAST)
+    assert result.config["noslip_block_dim"] == 1
