@@ -131,6 +131,9 @@ def main(argv: list[str] | None = None) -> None:
                              "batched call per step (on, evaluate()'s default) and/or one call per policy (off)")
     parser.add_argument("--step-graph", nargs="+", default=["auto"], choices=["auto", "off"],
                         help="warp rows with the env step captured as one CUDA graph (auto) and/or eager (off)")
+    parser.add_argument("--noslip-block-dims", type=int, nargs="+", default=[1],
+                        help="warp rows with MuJoCo Warp's no-slip kernel in thread blocks of these sizes (1, the "
+                             "warp backend's default; 32, MuJoCo Warp's); matters for the Adroit tasks only")
     parser.add_argument("--fuse", nargs="+", default=["off"], choices=["off", "on"],
                         help="warp rows without and/or with the env step's torch work compiled (fuse_ops)")
     parser.add_argument("--rollout-graph", nargs="+", default=["off"], choices=["on", "off"],
@@ -153,14 +156,14 @@ def main(argv: list[str] | None = None) -> None:
             evaluate_many(make_policies(args.policies, task, 1, torch_device)[0], task, episodes=args.episodes,
                           backend="warp", device=args.device, max_episode_steps=args.warmup_steps, progress=False)
         if "warp" in args.backends:
-            variants = [(m, f, r, st) for f in args.fuse for m in args.step_graph for r in args.rollout_graph
-                        for st in args.stack]
-            for mode, fuse, loop, stack in variants:
+            variants = [(m, f, r, st, nb) for f in args.fuse for m in args.step_graph for r in args.rollout_graph
+                        for st in args.stack for nb in args.noslip_block_dims]
+            for mode, fuse, loop, stack, noslip_block in variants:
                 for k in args.packed:
                     policies, source = make_policies(args.policies, task, k, torch_device)
                     options = {"device": args.device, "progress": False, "fuse_ops": fuse == "on",
                                "step_graph": None if mode == "auto" else False, "rollout_graph": loop == "on",
-                               "stack_policies": stack == "on"}
+                               "stack_policies": stack == "on", "noslip_block_dim": noslip_block}
                     results = evaluate_many(policies, task, episodes=args.episodes, backend="warp",
                                             max_episode_steps=args.max_steps, **options)
                     config = results[0].config
@@ -168,18 +171,21 @@ def main(argv: list[str] | None = None) -> None:
                               else "step graph" if config.get("step_graph") else "")
                     calls = config.get("policy_calls_per_step", k)
                     stacked = f"{calls} policy call{'s' * (calls != 1)}" if calls != k else ""
+                    noslip = f"no-slip blocks of {noslip_block}" if len(args.noslip_block_dims) > 1 else ""
                     label = "warp ({})".format(", ".join(
-                        x for x in (results[0].device, graphs, "fused" * (fuse == "on"), stacked) if x))
+                        x for x in (results[0].device, graphs, "fused" * (fuse == "on"), stacked, noslip) if x))
                     row = _row(task.env_id, label, k, results)
                     row["policy_source"] = source
                     row["capture_errors"] = {key: config[key] for key in ("step_graph_error", "rollout_graph_error")
                                              if config.get(key)}
-                    worlds = k * args.episodes
-                    if worlds not in physics.setdefault(task.env_id, {}):
-                        physics[task.env_id][worlds] = (
-                            trajectory_physics_ms(policies, task, args.episodes, args.device, args.max_steps),
-                            physics_ms(task, worlds, args.device, args.physics_steps))
-                    row["physics_ms"], row["physics_at_rest_ms"] = physics[task.env_id][worlds]
+                    row["noslip_block_dim"] = config["noslip_block_dim"]
+                    key = (k * args.episodes, noslip_block)
+                    if key not in physics.setdefault(task.env_id, {}):
+                        physics[task.env_id][key] = (
+                            trajectory_physics_ms(policies, task, args.episodes, args.device, args.max_steps,
+                                                  noslip_block),
+                            physics_ms(task, key[0], args.device, args.physics_steps, noslip_block))
+                    row["physics_ms"], row["physics_at_rest_ms"] = physics[task.env_id][key]
                     row["overhead_pct"] = 100.0 * (row["ms_per_batch_step"] / row["physics_ms"] - 1.0)
                     rows.append(row)
         if "gymnasium" in args.backends:
@@ -198,19 +204,20 @@ def main(argv: list[str] | None = None) -> None:
                                         indent=2) + "\n")
 
 
-def trajectory_physics_ms(policies: dict, task, episodes: int, device: str | None, max_steps: int | None) -> float:
+def trajectory_physics_ms(policies: dict, task, episodes: int, device: str | None, max_steps: int | None,
+                          noslip_block_dim: int | None = None) -> float:
     """MuJoCo Warp physics time per env step along the evaluation's own trajectories, in ms.
 
     The physics cost of a step depends on the state (contacts, constraint rows, solver iterations: an Adroit
     hand's no-slip solve takes several times longer while it grasps than at rest), so the evaluation is run once
     more with the env step eager and every physics launch timed (:func:`timed_physics_launches`).
     """
-    spans = timed_physics_launches(policies, task, episodes, device, max_steps)
+    spans = timed_physics_launches(policies, task, episodes, device, max_steps, noslip_block_dim)
     return sum(spans) / len(spans)
 
 
 def timed_physics_launches(policies: dict, task, episodes: int, device: str | None,
-                           max_steps: int | None) -> list[float]:
+                           max_steps: int | None, noslip_block_dim: int | None = None) -> list[float]:
     """The evaluation run with the env step eager, returning the ms of each physics launch (one per batch step):
     CUDA events around the launch on CUDA (the step's other work is queued outside them), the wall clock on Warp's
     CPU device."""
@@ -234,7 +241,7 @@ def timed_physics_launches(policies: dict, task, episodes: int, device: str | No
     WarpBatchEnv._physics = timed  # type: ignore[method-assign]
     try:
         evaluate_many(policies, task, episodes=episodes, backend="warp", device=device, max_episode_steps=max_steps,
-                      progress=False, step_graph=False, rollout_graph=False)
+                      progress=False, step_graph=False, rollout_graph=False, noslip_block_dim=noslip_block_dim)
     finally:
         WarpBatchEnv._physics = launch_physics  # type: ignore[method-assign]
     if spans and isinstance(spans[0], tuple):
@@ -243,12 +250,12 @@ def timed_physics_launches(policies: dict, task, episodes: int, device: str | No
     return spans
 
 
-def physics_ms(task, worlds: int, device: str | None, steps: int = 200) -> float:
+def physics_ms(task, worlds: int, device: str | None, steps: int = 200, noslip_block_dim: int | None = None) -> float:
     """MuJoCo Warp physics alone (the env step's substeps, graph-replayed) in ms per env step at ``worlds``, from
     the reset state with zero controls (cheaper than along a trajectory wherever contacts build up)."""
     from evaluation.warp_env import WarpBatchEnv
 
-    env = WarpBatchEnv(task, worlds, device=device, step_graph=False)
+    env = WarpBatchEnv(task, worlds, device=device, step_graph=False, noslip_block_dim=noslip_block_dim)
     env.reset(seeds=0)
     with env.stream_scope():
         for _ in range(5):

@@ -149,6 +149,7 @@ def evaluate_many(
     stack_policies: bool = True,
     warp_sizes: WarpSizes | None = None,
     on_progress: Callable[[list[int]], None] | None = None,
+    noslip_block_dim: int | None = None,
 ) -> list[EvaluationResult]:
     """Evaluate several policies on the same episodes of one task.
 
@@ -194,6 +195,8 @@ def evaluate_many(
             of one call each; the result's config counts the calls (``policy_calls_per_step``). ``False``: one
             call per policy.
         warp_sizes: warp backend: contact/constraint buffer sizes (default: the task's).
+        noslip_block_dim: warp backend: threads per block of MuJoCo Warp's no-slip kernel (default 1: one world
+            per block, 3.5x faster than MuJoCo Warp's 32 on Adroit; see :class:`evaluation.warp_env.WarpBatchEnv`).
         on_progress: called after every env step with the number of finished episodes of each
             policy (a list, in order); an exception it raises stops the evaluation and propagates
             (the evaluation service reports job progress and cancels jobs this way).
@@ -237,7 +240,7 @@ def evaluate_many(
         records, timing, config = run_warp(
             task, adapters, episodes, seed, device=device, max_episode_steps=max_episode_steps,
             graph=graph, step_graph=step_graph, fuse_ops=fuse_ops, rollout_graph=rollout_graph, sizes=warp_sizes,
-            stack=stack_policies,
+            stack=stack_policies, noslip_block_dim=noslip_block_dim,
             references=horizon_refs,
             progress=progress,
             on_progress=on_progress,

@@ -48,6 +48,8 @@ class WarpRollout:
     ``stack``: consecutive policies that declare they stack (``stack_key``, ``stack``; yoeo-policies' actor and BC
     policies of one network shape) act in one batched call for all their worlds instead of one call each
     (:func:`evaluation.policy.stack_policies`; :attr:`groups`). ``False``: one call per policy.
+
+    ``noslip_block_dim``: threads per block of MuJoCo Warp's no-slip kernel (:class:`WarpBatchEnv`; ``None``: 1).
     """
 
     def __init__(
@@ -64,6 +66,7 @@ class WarpRollout:
         fuse_ops: bool = False,
         rollout_graph: bool | None = None,
         stack: bool = True,
+        noslip_block_dim: int | None = None,
     ) -> None:
         self.task = task
         self.policies = list(policies)
@@ -73,7 +76,8 @@ class WarpRollout:
         self.references = [ref for ref in references if ref.episode_steps]
         self.env = WarpBatchEnv(task, len(self.policies) * self.episodes, device=device, graph=graph,
                                 sizes=sizes, max_episode_steps=max_episode_steps, step_graph=step_graph,
-                                fuse_ops=fuse_ops, dict_observations=any(p.reads_dict for p in self.policies))
+                                fuse_ops=fuse_ops, dict_observations=any(p.reads_dict for p in self.policies),
+                                noslip_block_dim=noslip_block_dim)
         self.seed = 0
         self._first_obs: torch.Tensor | None = None
         self._tally = _Tally(self.env.nworld, self.env.device, [ref.episode_steps for ref in self.references],
@@ -340,11 +344,13 @@ def run_warp(
     on_progress: Callable[[list[int]], None] | None = None,
     rollout_graph: bool | None = None,
     stack: bool = True,
+    noslip_block_dim: int | None = None,
 ) -> tuple[list[list[EpisodeRecord]], dict[str, float], dict[str, object]]:
     """Evaluate the policies on one Warp batch: (records per policy, timing, config)."""
     rollout = WarpRollout(task, policies, episodes, device=device, max_episode_steps=max_episode_steps,
                           graph=graph, sizes=sizes, references=references, step_graph=step_graph,
-                          fuse_ops=fuse_ops, rollout_graph=rollout_graph, stack=stack)
+                          fuse_ops=fuse_ops, rollout_graph=rollout_graph, stack=stack,
+                          noslip_block_dim=noslip_block_dim)
     rollout.compile_fused_ops(seed)
     start = time.perf_counter()
     rollout.reset(seed)

@@ -116,7 +116,7 @@ class WarpBatchEnv:
             default until measured on a GPU (``bench/check_step_graph.py --fuse``); the results agree with
             the unfused step to float rounding, not bit for bit.
         noslip_block_dim: threads per block of MuJoCo Warp's no-slip kernel (``Model.block_dim.noslip_solve``,
-            32 in MuJoCo Warp). The kernel runs one thread per world; in blocks of 1 each world gets a warp of its
+            32 in MuJoCo Warp; ``None``: :data:`NOSLIP_BLOCK_DIM`, 1). The kernel runs one thread per world; in blocks of 1 each world gets a warp of its
             own, which took the Adroit physics along trained policies' episodes from 136 to 39 ms per env step
             at 400 worlds on an H100 (Relocate; ``bench/profile_physics.py``), the no-slip solve being 96% of it.
             The arithmetic per world is the same; the results differ only as two runs of the same launch do
@@ -135,10 +135,11 @@ class WarpBatchEnv:
         dict_observations: bool = False,
         step_graph: bool | None = None,
         fuse_ops: bool = False,
-        noslip_block_dim: int = NOSLIP_BLOCK_DIM,
+        noslip_block_dim: int | None = None,
     ) -> None:
         if nworld < 1:
             raise ValueError(f"nworld must be >= 1, got {nworld}")
+        noslip_block_dim = NOSLIP_BLOCK_DIM if noslip_block_dim is None else noslip_block_dim
         if isinstance(noslip_block_dim, bool) or not isinstance(noslip_block_dim, int) or noslip_block_dim < 1:
             raise ValueError(f"noslip_block_dim must be an integer >= 1, got {noslip_block_dim!r}")
         if dict_observations and not task.has_dict_observation:

@@ -330,3 +330,6 @@ def test_noslip_kernel_block_size_is_set_on_the_warp_model_and_recorded() -> Non
             WarpBatchEnv(task, 1, device="cpu", noslip_block_dim=bad)
     result = evaluate(hopper_policy(), "hopper", episodes=1, backend="warp", max_episode_steps=3, **FAST)
     assert result.config["noslip_block_dim"] == 1
+    chosen = evaluate(hopper_policy(), "hopper", episodes=1, backend="warp", max_episode_steps=3, noslip_block_dim=4,
+                      **FAST)
+    assert chosen.config["noslip_block_dim"] == 4
