@@ -257,8 +257,14 @@ def physics_ms(task, worlds: int, device: str | None, steps: int = 200, noslip_b
 
     env = WarpBatchEnv(task, worlds, device=device, step_graph=False, noslip_block_dim=noslip_block_dim)
     env.reset(seeds=0)
+    return physics_launch_ms(env, steps, warmup=5)
+
+
+def physics_launch_ms(env, steps: int, warmup: int = 1) -> float:
+    """Wall ms per physics launch of ``env`` (a :class:`~evaluation.warp_env.WarpBatchEnv`) over ``steps`` launches
+    after ``warmup`` untimed ones, from its current state (which advances; the controls stay as they are)."""
     with env.stream_scope():
-        for _ in range(5):
+        for _ in range(warmup):
             env._physics()
         env.synchronize()
         start = time.perf_counter()

@@ -17,14 +17,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from collections import defaultdict
 from pathlib import Path
 
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from bench_evaluation import shipped_policies
+from bench_evaluation import physics_launch_ms, shipped_policies
 from evaluation.tasks import get_task
 from evaluation.warp_env import WarpBatchEnv
 
@@ -61,18 +60,6 @@ def kernel_profile(env: WarpBatchEnv, calls: int) -> tuple[float, list[tuple[str
     return sum(r[1] for r in rows), rows
 
 
-def wall_ms(env: WarpBatchEnv, calls: int) -> float:
-    """Wall ms per physics launch (the state advances; controls stay as they are)."""
-    with env.stream_scope():
-        env._physics()
-        env.synchronize()
-        began = time.perf_counter()
-        for _ in range(calls):
-            env._physics()
-        env.synchronize()
-    return (time.perf_counter() - began) / calls * 1e3
-
-
 def saved_state(env: WarpBatchEnv) -> dict[str, torch.Tensor]:
     return {name: view.clone() for name, view in env._state_views.items()}
 
@@ -93,12 +80,12 @@ def measure(env: WarpBatchEnv, calls: int) -> dict:
     state = saved_state(env)
     kernel_us, kernels = kernel_profile(env, calls)
     restore(env, state)
-    with_noslip = wall_ms(env, calls)
+    with_noslip = physics_launch_ms(env, calls)
     iterations = env.m.opt.noslip_iterations
     env.m.opt.noslip_iterations = 0
     env._graph = env._capture()
     restore(env, state)
-    without_noslip = wall_ms(env, calls)
+    without_noslip = physics_launch_ms(env, calls)
     env.m.opt.noslip_iterations = iterations
     env._graph = env._capture()
     restore(env, state)
@@ -121,7 +108,7 @@ def noslip_block_dims(env: WarpBatchEnv, dims: list[int], calls: int) -> list[di
         env.m.block_dim.noslip_solve = dim
         env._graph = env._capture()
         restore(env, state)
-        ms = wall_ms(env, calls)
+        ms = physics_launch_ms(env, calls)
         qpos = env._state_views["qpos"].clone()
         reference = qpos if reference is None else reference
         rows.append({"block_dim": dim, "wall_ms": ms, "qpos_max_diff": float((qpos - reference).abs().max())})
