@@ -32,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from evaluation import evaluate_many  # noqa: E402
 from evaluation.tasks import get_task, known_tasks  # noqa: E402
+from evaluation.warp_env import NOSLIP_BLOCK_DIM  # noqa: E402
 
 DEFAULT_TASKS = ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"]
 LOCOMOTION = set(DEFAULT_TASKS)
@@ -131,7 +132,7 @@ def main(argv: list[str] | None = None) -> None:
                              "batched call per step (on, evaluate()'s default) and/or one call per policy (off)")
     parser.add_argument("--step-graph", nargs="+", default=["auto"], choices=["auto", "off"],
                         help="warp rows with the env step captured as one CUDA graph (auto) and/or eager (off)")
-    parser.add_argument("--noslip-block-dims", type=int, nargs="+", default=[1],
+    parser.add_argument("--noslip-block-dims", type=int, nargs="+", default=[NOSLIP_BLOCK_DIM],
                         help="warp rows with MuJoCo Warp's no-slip kernel in thread blocks of these sizes (1, the "
                              "warp backend's default; 32, MuJoCo Warp's); matters for the Adroit tasks only")
     parser.add_argument("--fuse", nargs="+", default=["off"], choices=["off", "on"],

@@ -196,7 +196,8 @@ def evaluate_many(
             call per policy.
         warp_sizes: warp backend: contact/constraint buffer sizes (default: the task's).
         noslip_block_dim: warp backend: threads per block of MuJoCo Warp's no-slip kernel (default 1: one world
-            per block, 3.5x faster than MuJoCo Warp's 32 on Adroit; see :class:`evaluation.warp_env.WarpBatchEnv`).
+            per block; Relocate's physics ran 3.5x faster than with MuJoCo Warp's 32; see
+            :class:`evaluation.warp_env.WarpBatchEnv`).
         on_progress: called after every env step with the number of finished episodes of each
             policy (a list, in order); an exception it raises stops the evaluation and propagates
             (the evaluation service reports job progress and cancels jobs this way).
