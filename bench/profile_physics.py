@@ -16,14 +16,16 @@ world either way). Needs a CUDA device.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
-from torch.profiler import ProfilerActivity, profile
 
 from bench_evaluation import physics_launch_ms, shipped_policies
+from profile_training_step import kernel_table
 from evaluation.tasks import get_task
 from evaluation.warp_env import WarpBatchEnv
 
@@ -46,18 +48,10 @@ def stage_of(kernel: str) -> str:
 def kernel_profile(env: WarpBatchEnv, calls: int) -> tuple[float, list[tuple[str, float, int]]]:
     """Profile ``calls`` physics launches; returns (kernel us per env step, every kernel as (name, us per env step,
     launches per env step), costliest first)."""
-    per_name: dict[str, list[float]] = defaultdict(list)
     with env.stream_scope():
         env.synchronize()
-        with profile(activities=[ProfilerActivity.CUDA]) as prof:
-            for _ in range(calls):
-                env._physics()
-            env.synchronize()
-    for event in prof.events():
-        if event.device_type == torch.autograd.DeviceType.CUDA and event.device_time > 0:
-            per_name[event.name].append(event.device_time)
-    rows = sorted(((name, sum(v) / calls, len(v) // calls) for name, v in per_name.items()), key=lambda r: -r[1])
-    return sum(r[1] for r in rows), rows
+        _, kernel_us, rows = kernel_table(env._physics, calls)
+    return kernel_us, rows
 
 
 def saved_state(env: WarpBatchEnv) -> dict[str, torch.Tensor]:
@@ -65,13 +59,30 @@ def saved_state(env: WarpBatchEnv) -> dict[str, torch.Tensor]:
 
 
 def restore(env: WarpBatchEnv, state: dict[str, torch.Tensor]) -> None:
+    import mujoco_warp as mjw
+
     with env.stream_scope():
         for name, value in state.items():
             env._state_views[name].copy_(value)
-        import mujoco_warp as mjw
-
         mjw.forward(env.m, env.d)
         env.synchronize()
+
+
+@contextlib.contextmanager
+def recaptured(env: WarpBatchEnv, settings: object, name: str, value: int,
+               state: dict[str, torch.Tensor]) -> Iterator[None]:
+    """Inside: ``settings.name = value`` (a MuJoCo Warp model option read when the physics is captured), the physics
+    graph recaptured and the env at ``state``; on exit the option, the graph and ``state`` are put back."""
+    original = getattr(settings, name)
+    setattr(settings, name, value)
+    env._graph = env._capture()
+    restore(env, state)
+    try:
+        yield
+    finally:
+        setattr(settings, name, original)
+        env._graph = env._capture()
+        restore(env, state)
 
 
 def measure(env: WarpBatchEnv, calls: int) -> dict:
@@ -81,20 +92,14 @@ def measure(env: WarpBatchEnv, calls: int) -> dict:
     kernel_us, kernels = kernel_profile(env, calls)
     restore(env, state)
     with_noslip = physics_launch_ms(env, calls)
-    iterations = env.m.opt.noslip_iterations
-    env.m.opt.noslip_iterations = 0
-    env._graph = env._capture()
-    restore(env, state)
-    without_noslip = physics_launch_ms(env, calls)
-    env.m.opt.noslip_iterations = iterations
-    env._graph = env._capture()
-    restore(env, state)
+    with recaptured(env, env.m.opt, "noslip_iterations", 0, state):
+        without_noslip = physics_launch_ms(env, calls)
     stages: dict[str, float] = defaultdict(float)
     for name, us, _ in kernels:
         stages[stage_of(name)] += us
     return {"kernel_us": kernel_us, "wall_ms": with_noslip, "wall_ms_without_noslip": without_noslip,
-            "noslip_iterations": iterations, "stages_us": dict(sorted(stages.items(), key=lambda kv: -kv[1])),
-            "kernels": kernels[:25]}
+            "noslip_iterations": env.m.opt.noslip_iterations,
+            "stages_us": dict(sorted(stages.items(), key=lambda kv: -kv[1])), "kernels": kernels[:25]}
 
 
 def noslip_block_dims(env: WarpBatchEnv, dims: list[int], calls: int) -> list[dict]:
@@ -102,19 +107,13 @@ def noslip_block_dims(env: WarpBatchEnv, dims: list[int], calls: int) -> list[di
     per world either way, so the arithmetic is the same), each from the env's current state; and the largest qpos
     difference after the timed launches against the first size's. The env is left as it was."""
     state = saved_state(env)
-    original = env.m.block_dim.noslip_solve
     rows, reference = [], None
     for dim in dims:
-        env.m.block_dim.noslip_solve = dim
-        env._graph = env._capture()
-        restore(env, state)
-        ms = physics_launch_ms(env, calls)
-        qpos = env._state_views["qpos"].clone()
+        with recaptured(env, env.m.block_dim, "noslip_solve", dim, state):
+            ms = physics_launch_ms(env, calls)
+            qpos = env._state_views["qpos"].clone()
         reference = qpos if reference is None else reference
         rows.append({"block_dim": dim, "wall_ms": ms, "qpos_max_diff": float((qpos - reference).abs().max())})
-    env.m.block_dim.noslip_solve = original
-    env._graph = env._capture()
-    restore(env, state)
     return rows
 
 
