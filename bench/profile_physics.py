@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import re
 from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,18 +30,20 @@ from profile_training_step import kernel_table
 from evaluation.tasks import get_task
 from evaluation.warp_env import WarpBatchEnv
 
-STAGES = (("noslip", "no-slip"), ("solver", "solver"), ("linesearch", "solver"), ("collision", "collision"),
-          ("broadphase", "collision"), ("narrowphase", "collision"), ("convex", "collision"),
-          ("primitive", "collision"), ("constraint", "constraint"), ("efc", "constraint"), ("smooth", "smooth"),
-          ("crb", "smooth"), ("factor", "smooth"), ("com", "smooth"), ("kinematics", "smooth"), ("rne", "smooth"),
-          ("passive", "smooth"), ("sensor", "sensor"), ("euler", "integrator"), ("implicit", "integrator"))
+STAGES = (("noslip", "no-slip"), ("solve", "solver"), ("linesearch", "solver"), ("cholesky", "solver"),
+          ("collision", "collision"), ("broadphase", "collision"), ("narrowphase", "collision"),
+          ("convex", "collision"), ("primitive", "collision"), ("constraint", "constraint"), ("efc", "constraint"),
+          ("limit", "constraint"), ("smooth", "smooth"), ("crb", "smooth"), ("factor", "smooth"), ("com", "smooth"),
+          ("kinematics", "smooth"), ("rne", "smooth"), ("cacc", "smooth"), ("cfrc", "smooth"),
+          ("actuator", "smooth"), ("passive", "smooth"), ("sensor", "sensor"), ("euler", "integrator"),
+          ("implicit", "integrator"))
 
 
 def stage_of(kernel: str) -> str:
     """The MuJoCo Warp stage a kernel's name points to (``other`` where none matches)."""
-    lowered = kernel.lower()
+    words = [w for w in re.split(r"[^a-z0-9]+", kernel.lower()) if w]  # "kernel" must not match "rne"
     for marker, stage in STAGES:
-        if marker in lowered:
+        if any(word.startswith(marker) for word in words):
             return stage
     return "other"
 
@@ -75,13 +78,13 @@ def recaptured(env: WarpBatchEnv, settings: object, name: str, value: int,
     graph recaptured and the env at ``state``; on exit the option, the graph and ``state`` are put back."""
     original = getattr(settings, name)
     setattr(settings, name, value)
-    env._graph = env._capture()
-    restore(env, state)
     try:
+        env.recapture_physics()
+        restore(env, state)
         yield
     finally:
         setattr(settings, name, original)
-        env._graph = env._capture()
+        env.recapture_physics()
         restore(env, state)
 
 

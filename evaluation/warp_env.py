@@ -163,6 +163,8 @@ class WarpBatchEnv:
             self._wp_stream = wp.stream_from_torch(self._torch_stream)
 
         self.mjm = task.warp_mj_model()
+        self.physics_capture_error: str | None = None
+        """Why the last capture of the physics substeps failed (``None``: it did, or none was tried)."""
         with self.stream_scope():
             batch_sizes = {name: self.nworld for name in task.batched_model_fields}
             self.m = mjw.put_model(self.mjm, batch_sizes=batch_sizes or None)
@@ -266,15 +268,33 @@ class WarpBatchEnv:
         for _ in range(self.frame_skip):
             mjw.step(self.m, self.d)
 
-    def _capture(self):  # -> wp.Graph | None
+    def _capture(self):  # -> wp.Graph | None  (call inside stream_scope: temporaries go on the env stream)
         import warp as wp
 
         try:
             with wp.ScopedCapture(device=self.wp_device, stream=self._wp_stream) as capture:
                 self._substeps()
-        except Exception:  # noqa: BLE001 - capture is an optimisation; eager launches are exact too
+        except Exception as error:  # noqa: BLE001 - capture is an optimisation; eager launches are exact too
+            self.physics_capture_error = f"{type(error).__name__}: {error}"
             return None
+        self.physics_capture_error = None
         return capture.graph
+
+    def recapture_physics(self) -> None:
+        """Record the physics substeps' CUDA graph again, after a change to a MuJoCo Warp model option that a
+        captured graph bakes in (``m.opt.noslip_iterations``, ``m.block_dim``).
+
+        Nothing is simulated (the state is left as it is).
+
+        Raises:
+            RuntimeError: the capture failed (:attr:`physics_capture_error` says why); the env then keeps no
+                graph and launches the physics eagerly, which is exact but slower.
+        """
+        with self.stream_scope():
+            self._graph = self._capture()
+        if self._graph is None:
+            raise RuntimeError(f"capturing the physics again failed ({self.physics_capture_error}); the env now "
+                               "launches it eagerly")
 
     def _physics(self) -> None:
         import warp as wp

@@ -56,6 +56,12 @@ def test_physics_profile_times_without_noslip_from_the_same_state_and_puts_every
     assert physics.stage_of("_noslip_solve__locals__kernel_4e3a_cuda_kernel_forward") == "no-slip"
     assert physics.stage_of("_primitive_narrowphase__locals__kernel") == "collision"
     assert physics.stage_of("Memset (Device)") == "other"
+    assert physics.stage_of("_solve_megakernel_onchip__locals__kernel_23da0600_cuda_kernel_forward") == "solver"
+    assert physics.stage_of("_tile_cholesky_factorize_solve_block__locals__kernel_30f7_cuda_kernel_forward") == "solver"
+    assert physics.stage_of("_efc_contact_jac_dense__locals__kernel_88d4_cuda_kernel_forward") == "constraint"
+    assert physics.stage_of("_comvel_branch__locals__kernel_2e16_cuda_kernel_forward") == "smooth"
+    assert physics.stage_of("_cacc_branch__locals__kernel_b10f_cuda_kernel_forward") == "smooth"
+    assert physics.stage_of("_unnamed__locals__kernel_0000_cuda_kernel_forward") == "other"  # not "rne" in kernel
 
     env = WarpBatchEnv(get_task("AdroitHandRelocate-v1"), 2, device="cpu", step_graph=False)
     env.reset(seeds=0)
@@ -71,4 +77,31 @@ def test_physics_profile_times_without_noslip_from_the_same_state_and_puts_every
     assert env.m.opt.noslip_iterations == result["noslip_iterations"] == 20
     assert result["wall_ms"] > 0 and result["wall_ms_without_noslip"] > 0
     for name, value in before.items():
+        torch.testing.assert_close(after[name], value, rtol=0, atol=0)
+
+
+def test_physics_profile_recaptures_the_physics_with_the_option_set_and_again_after_putting_it_back(monkeypatch) -> None:
+    pytest.importorskip("mujoco_warp")
+    import torch
+
+    from evaluation.tasks import get_task
+    from evaluation.warp_env import WarpBatchEnv
+
+    monkeypatch.syspath_prepend(str(BENCH_DIR))
+    physics = load_bench_script("profile_physics")
+    env = WarpBatchEnv(get_task("AdroitHandRelocate-v1"), 2, device="cpu", step_graph=False)
+    env.reset(seeds=0)
+    first = env._graph
+    env.recapture_physics()
+    assert env._graph is not None and env._graph is not first and env.physics_capture_error is None
+    captured = []
+    monkeypatch.setattr(env, "recapture_physics", lambda: captured.append(env.m.block_dim.noslip_solve))
+    state = physics.saved_state(env)
+    original = env.m.block_dim.noslip_solve
+    with physics.recaptured(env, env.m.block_dim, "noslip_solve", original + 7, state):
+        assert env.m.block_dim.noslip_solve == original + 7
+    assert captured == [original + 7, original]  # captured inside with the new size, then with the old one
+    assert env.m.block_dim.noslip_solve == original
+    after = physics.saved_state(env)
+    for name, value in state.items():
         torch.testing.assert_close(after[name], value, rtol=0, atol=0)

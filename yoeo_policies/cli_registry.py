@@ -117,6 +117,20 @@ def cmd_registry_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_registry_evaluate(args: argparse.Namespace) -> int:
+    """Evaluate the registry's published policies again and print each new score beside the recorded one."""
+    from .registry_eval import rescore_registry
+
+    report = rescore_registry(args.registry, kinds=args.kinds, tasks=args.tasks, ids=args.ids,
+                              episodes=args.episodes, backend=args.backend, seed=args.seed, device=args.device,
+                              progress=not args.no_progress)
+    print(report.table())
+    if args.out_json:
+        report.save(args.out_json)
+        print(f"wrote {args.out_json}", file=sys.stderr)
+    return 0
+
+
 def _slim_modules(text: str | None) -> list[str] | None:
     if text is None:
         return None
@@ -226,6 +240,23 @@ def add_commands(subparsers: Any) -> None:
     q.add_argument("--out-png", default=None, help="write the bar chart (PNG) here")
     q.add_argument("--out-json", default=None, help="write the aggregate as JSON here")
     q.set_defaults(func=_guarded(cmd_registry_report))
+    q = commands.add_parser(
+        "evaluate", help="score the latest suite-published revisions again, beside the scores they record",
+        description="Evaluate the given policy kinds of the latest revision of every policy published by yoeo "
+                    "suite-publish (the policies of one task in one batch) and print each new D4RL-normalised "
+                    "score beside the one the revision records for its published seed.")
+    q.add_argument("--registry", default=None, help="registry directory (default: the shipped registry)")
+    q.add_argument("--kinds", nargs="+", default=["actor", "bc"], choices=["actor", "nonparametric", "bc"],
+                   help="policy kinds to evaluate (default: actor bc; nonparametric needs each dataset)")
+    q.add_argument("--tasks", nargs="+", default=None, help="only the policies of these tasks")
+    q.add_argument("--ids", nargs="+", default=None, help="only these ids (org/name)")
+    q.add_argument("--episodes", type=int, default=100)
+    q.add_argument("--backend", default="auto", choices=["auto", "warp", "gymnasium"])
+    q.add_argument("--seed", type=int, default=0, help="episode i resets with seed + i")
+    q.add_argument("--device", default=None, help="Warp device (default: CUDA if available, else cpu)")
+    q.add_argument("--out-json", default=None, help="write the rows as JSON here")
+    q.add_argument("--no-progress", action="store_true")
+    q.set_defaults(func=_guarded(cmd_registry_evaluate))
     q = commands.add_parser("prune", help="remove superseded revisions (all but each policy's newest) from a registry")
     q.add_argument("--registry", required=True,
                    help="registry directory to prune (the shipped one is yoeo_policies/pretrained/ in a checkout)")
