@@ -163,3 +163,101 @@ def test_learning_curves_from_snapshots_and_final_checkpoints(suite, tmp_path, c
     written = json.loads(json_path.read_text())
     assert len(written["curves"]) == 3 and written["curves"][0]["points"]
     assert png_path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _curve_dict(suite, run, kind, dataset, seed, points, algorithm="yoeo"):
+    """A curve as ``suite-curve --out-json`` writes it; ``points``: ``(step, score)``, the last one final."""
+    return {"suite": suite, "run": run, "algorithm": algorithm, "kind": kind, "dataset": dataset, "seed": seed,
+            "stage": "stage2", "data_score": None, "best_step": None, "best_score": None, "plateau_step": None,
+            "points": [{"step": step, "score": score, "stderr": 0.5, "mean_return": None, "episodes": 2,
+                        "backend": "gymnasium", "final": i == len(points) - 1}
+                       for i, (step, score) in enumerate(points)]}
+
+
+def _curve_file(path, curves, **top):
+    data = {"format": {"name": "yoeo-suite-curve", "version": 1}, "storage_dtype": "float32", "curves": curves,
+            "notes": ["old/walker-yoeo-s9: not finished, left out"], **top}
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_curves_of_earlier_files_are_included_once_and_summarised_over_seeds(suite, tmp_path, capsys):
+    import math
+
+    out, _ = suite
+    own = {(c.run, c.kind): c for c in build_curves(out).curves}
+    walker = "yoeo-gen/walker2d/medium-v0"
+    first = _curve_file(tmp_path / "first.json", [
+        _curve_dict("old", "walker-yoeo-s1", "nonparametric", walker, 1, [(3, 10.0), (6, 20.0), (7, 30.0)]),
+        _curve_dict("old", "walker-yoeo-s2", "nonparametric", walker, 2, [(3, 14.0), (6, 26.0), (8, 40.0),
+                                                                         (9, 36.0)]),
+        _curve_dict("old", "hopper-yoeo-s1", "actor", DATASET_ID, 1, [(3, 1.0), (6, 2.0), (8, 3.0)]),
+        _curve_dict("out", "hopper-yoeo-s0", "actor", DATASET_ID, 0, [(3, 99.0), (8, 99.0)])])  # the suite's
+    second = _curve_file(tmp_path / "second.json", [
+        _curve_dict("old", "walker-yoeo-s1", "nonparametric", walker, 1, [(3, -50.0), (7, -50.0)])])  # first's
+    curves = build_curves(out, include_json=[first, second])
+    keys = [(c.suite, c.run, c.kind) for c in curves.curves]
+    assert len(keys) == len(set(keys)) == len(own) + 3
+    actor = next(c for c in curves.curves if (c.suite, c.run, c.kind) == ("out", "hopper-yoeo-s0", "actor"))
+    assert actor.points == own[("hopper-yoeo-s0", "actor")].points, "the suite's own curve wins"
+    assert [p.score for p in next(c for c in curves.curves if c.run == "walker-yoeo-s1").points] == [10.0, 20.0, 30.0]
+    assert "first.json: 3 curve(s) included, 1 already here left out" in curves.notes
+    assert "second.json: 0 curve(s) included, 1 already here left out" in curves.notes
+    assert "first.json: old/walker-yoeo-s9: not finished, left out" in curves.notes
+
+    summaries = {(s.dataset, s.kind): s for s in curves.seed_summaries}
+    assert sorted(summaries) == [(DATASET_ID, "actor"), (walker, "nonparametric")], "only where 2+ seeds"
+    np_walker = summaries[(walker, "nonparametric")]
+    assert [c.seed for c in np_walker.curves] == [1, 2]
+    assert [step for step, _ in np_walker.steps] == [3, 6], "the steps both seeds have (not 7, 8 or 9)"
+    (_, at3), (_, at6) = np_walker.steps
+    assert (at3.mean, at3.std, at3.n) == (12.0, pytest.approx(math.sqrt(8.0)), 2)  # 10 and 14
+    assert (at6.mean, at6.std) == (23.0, pytest.approx(math.sqrt(18.0)))  # 20 and 26
+    assert [(p.step, p.score) for p in np_walker.finals] == [(7, 30.0), (9, 36.0)]
+    assert (np_walker.final.mean, np_walker.final.std) == (33.0, pytest.approx(math.sqrt(18.0)))
+    hopper = summaries[(DATASET_ID, "actor")]
+    assert [step for step, _ in hopper.steps] == [3, 6, 8]
+    scores = [p.score for p in own[("hopper-yoeo-s0", "actor")].points]
+    for (step, stat), theirs, ours in zip(hopper.steps, (1.0, 2.0, 3.0), scores):
+        assert stat.mean == pytest.approx((ours + theirs) / 2)
+        assert stat.std == pytest.approx(abs(ours - theirs) / math.sqrt(2))
+
+    json_path, png_path = tmp_path / "curves.json", tmp_path / "curves.png"
+    assert main(["suite-curve", str(out), "--include-json", str(first), str(second), "--out-json", str(json_path),
+                 "--out-png", str(png_path)]) == 0
+    printed = capsys.readouterr().out
+    assert (f"seeds 1,2 nonparametric ({walker}): 3: 12.0 ± 2.8 (n=2), 6: 23.0 ± 4.2 (n=2) | final 33.0 ± 4.2 (n=2) "
+            "(seed 1 30.0 at 7, seed 2 36.0 at 9)") in printed
+    written = json.loads(json_path.read_text())
+    assert written["format"] == {"name": "yoeo-suite-curve", "version": 1}
+    assert len(written["curves"]) == len(own) + 3
+    entry = next(s for s in written["seed_summary"] if s["dataset"] == walker)
+    assert entry["seeds"] == [1, 2] and entry["runs"] == ["old/walker-yoeo-s1", "old/walker-yoeo-s2"]
+    assert entry["steps"] == [{"step": 3, "mean": 12.0, "std": pytest.approx(math.sqrt(8.0)), "n": 2},
+                              {"step": 6, "mean": 23.0, "std": pytest.approx(math.sqrt(18.0)), "n": 2}]
+    assert entry["final"]["points"] == [{"seed": 1, "run": "old/walker-yoeo-s1", "step": 7, "score": 30.0},
+                                        {"seed": 2, "run": "old/walker-yoeo-s2", "step": 9, "score": 36.0}]
+    assert png_path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # a written file is included again as it was: every curve is the suite's or already there
+    again = build_curves(out, include_json=[json_path])
+    assert [(c.suite, c.run, c.kind) for c in again.curves] == [(c.suite, c.run, c.kind) for c in curves.curves]
+
+
+def test_curve_files_that_are_not_curve_files_are_refused(suite, tmp_path, capsys):
+    from yoeo_policies.suite_eval import SuiteEvalError
+
+    out, _ = suite
+    report = _curve_file(tmp_path / "report.json", [], format={"name": "yoeo-suite-report", "version": 1})
+    newer = _curve_file(tmp_path / "newer.json", [], format={"name": "yoeo-suite-curve", "version": 2})
+    broken = tmp_path / "broken.json"
+    broken.write_text("{not json")
+    pointless = _curve_file(tmp_path / "pointless.json", [{"suite": "s", "run": "r", "kind": "actor"}])
+    for path, message in ((report, r"report.json is not a yoeo-suite-curve file \(format: .*yoeo-suite-report"),
+                          (newer, "newer.json is yoeo-suite-curve version 2; this yoeo_policies reads version 1"),
+                          (broken, "broken.json is not valid JSON"),
+                          (pointless, r"pointless.json: curves\[0\] is not a curve \(KeyError: 'points'\)"),
+                          (tmp_path / "missing.json", "cannot read curve file .*missing.json")):
+        with pytest.raises(SuiteEvalError, match=message):
+            build_curves(out, include_json=[path])
+    assert main(["suite-curve", str(out), "--include-json", str(newer)]) == 2
+    assert "version 2" in capsys.readouterr().err

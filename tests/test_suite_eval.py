@@ -322,3 +322,147 @@ def test_float16_copies_are_evaluated_and_published_as_they_ship(suite, data, tm
                                   .act(obs), ActorPolicy.from_pretrained(out / RUNS[0] / "checkpoint-float16").act(obs))
     with pytest.raises(SuiteEvalError, match="storage dtype must be one of float32, float16"):
         read_suite(out, "bfloat16")
+
+
+YOEO_ID, BC_ID = "yoeo/hopper-medium-tiny-gen", "yoeo/hopper-medium-tiny-gen-bc"
+
+
+def _files(root):
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*") if p.is_file()} if root.exists() \
+        else {}
+
+
+def _mean_score(out, run, kind):
+    return read_eval(out / run / "eval" / f"{kind}.json")["summary"]["scores"]["d4rl"]["mean"]
+
+
+def test_publish_merges_the_seeds_of_earlier_revisions(suite, data, tmp_path, capsys):
+    """Seed 1 published earlier from another suite, trained on another generation of the data and evaluated with
+    other episode seeds; seed 0 published now with it: both in eval_results and the card, mean and std over both,
+    and publishing again adds nothing."""
+    import math
+    import shutil
+
+    from yoeo_policies.registry_report import build_registry_report
+    from yoeo_policies.suite_publish import publish_suite
+
+    out, _ = suite
+    earlier, other_sha = tmp_path / "earlier", "ab" * 32
+    shutil.copytree(out, earlier)
+    for run in (RUNS[1], RUNS[3]):
+        for path in (earlier / run / "eval").glob("*.json"):
+            payload = json.loads(path.read_text())
+            if "suite_eval" in payload:
+                payload["suite_eval"]["dataset"]["sha256"] = other_sha
+                payload["suite_eval"]["options"]["seed"] = 100
+                path.write_text(json.dumps(payload))
+    registry = tmp_path / "registry"
+    assert [p.policy_id for p in publish_suite(earlier, registry, runs=[RUNS[1], RUNS[3]])] == [f"{BC_ID}@r1",
+                                                                                              f"{YOEO_ID}@r1"]
+    assert main(["suite-publish", str(out), "--registry", str(registry), "--runs", RUNS[0], RUNS[2],
+                 "--merge-seeds-from", f"{YOEO_ID}@r1", f"{BC_ID}@r1"]) == 0
+    printed = [line.split() for line in capsys.readouterr().out.splitlines()[1:]]
+    assert [(line[0], line[1], line[4]) for line in printed] == [(f"{BC_ID}@r2", "published", "(0,1)"),
+                                                                 (f"{YOEO_ID}@r2", "published", "(0,1)")]
+
+    revision = registry / "yoeo" / "hopper-medium-tiny-gen" / "r2"
+    results = json.loads((revision / "eval_results.json").read_text())
+    assert results["policy"] == f"{RUNS[0]}/nonparametric", "this suite's lowest seed is published"
+    a0, a1 = _mean_score(out, RUNS[0], "actor"), _mean_score(out, RUNS[1], "actor")
+    n0, n1 = _mean_score(out, RUNS[0], "nonparametric"), _mean_score(out, RUNS[1], "nonparametric")
+    assert results["suite"]["seeds"] == [
+        {"run": RUNS[0], "seed": 0, "actor": a0, "nonparametric": n0, "dataset_sha256": data.sha256()},
+        {"run": RUNS[1], "seed": 1, "actor": a1, "nonparametric": n1, "from": f"{YOEO_ID}@r1",
+         "options": {"episodes": 2, "seed": 100, "backend": "gymnasium", "max_episode_steps": 40},
+         "storage_dtype": "float32", "dataset_sha256": other_sha}]
+    summary = results["suite"]["summary"]
+    for kind, (x, y) in (("actor", (a0, a1)), ("nonparametric", (n0, n1))):
+        assert summary[kind]["n"] == 2
+        assert summary[kind]["mean"] == pytest.approx((x + y) / 2)
+        assert summary[kind]["std"] == pytest.approx(abs(x - y) / math.sqrt(2))  # sample std of two values
+
+    card = (revision / "README.md").read_text()
+    assert "| run | seed | from | YOEO π_φ (actor) | YOEO π~ (non-parametric) |" in card
+    assert f"| `{RUNS[0]}` | 0 | this suite | {a0:.1f} | {n0:.1f} |" in card
+    assert f"| `{RUNS[1]}` | 1 | `{YOEO_ID}@r1` | {a1:.1f} | {n1:.1f} |" in card
+    mean, std = (n0 + n1) / 2, abs(n0 - n1) / math.sqrt(2)
+    assert f"**{mean:.1f} ± {std:.1f}** (n=2) |" in card
+    assert "not all trained on the same data" in card
+    assert f"seed 0 (this suite) on sha256 `{data.sha256()}`" in card
+    assert f"seed 1 (`{YOEO_ID}@r1`) on sha256 `{other_sha}`" in card
+    assert "not all evaluated alike" in card and "episode i reset with seed 100 + i" in card
+    assert "Evaluation: 2 episodes per seed" not in card, "no line that holds for one of the seeds only"
+
+    bc = json.loads((registry / "yoeo" / "hopper-medium-tiny-gen-bc" / "r2" / "eval_results.json").read_text())
+    b0, b1 = _mean_score(out, RUNS[2], "bc"), _mean_score(out, RUNS[3], "bc")
+    assert [(s["run"], s["bc"], s.get("from")) for s in bc["suite"]["seeds"]] == [
+        (RUNS[2], b0, None), (RUNS[3], b1, f"{BC_ID}@r1")]
+    assert bc["suite"]["summary"]["bc"] == pytest.approx({"mean": (b0 + b1) / 2, "std": abs(b0 - b1) / math.sqrt(2),
+                                                          "n": 2})
+    row = build_registry_report(registry).rows[0]
+    assert row.nonparametric.n == 2 and row.nonparametric.mean == pytest.approx(mean)
+
+    before = _files(registry)
+    again = publish_suite(out, registry, runs=[RUNS[0], RUNS[2]], merge_seeds_from=[f"{YOEO_ID}@r1", f"{BC_ID}@r1"])
+    assert [(p.policy_id, p.status, p.seeds) for p in again] == [(f"{BC_ID}@r2", "unchanged", (0, 1)),
+                                                                 (f"{YOEO_ID}@r2", "unchanged", (0, 1))]
+    assert _files(registry) == before
+
+
+def _revision(registry, policy_id, run_dir, kind, seeds=None, **suite_eval):
+    """Publish a run's checkpoint as a revision of ``policy_id`` with its evaluation of ``kind``, ``suite_eval``
+    changed as given and, with ``seeds``, a suite block listing those seed records."""
+    from yoeo_policies.registry import Registry
+
+    payload = read_eval(run_dir / "eval" / f"{kind}.json")
+    payload["suite_eval"].update(suite_eval)
+    if seeds is not None:
+        payload["suite"] = {"seeds": seeds, "options": payload["suite_eval"]["options"], "default_kind": kind}
+    return str(Registry(registry).publish(run_dir / "checkpoint", policy_id, payload, policy_kind=kind).id)
+
+
+def test_publish_refuses_seeds_it_cannot_merge_and_publishes_nothing(suite, tmp_path, capsys):
+    import shutil
+
+    from yoeo_policies.suite_publish import publish_suite
+
+    out, _ = suite
+    registry = tmp_path / "registry"
+    yoeo_seed = [{"run": "old-hopper-yoeo-s1", "seed": 1, "actor": 1.0, "nonparametric": 2.0}]
+    good = _revision(registry, YOEO_ID, out / RUNS[1], "nonparametric", yoeo_seed)
+    good_bc = _revision(registry, BC_ID, out / RUNS[3], "bc", [{"run": "old-hopper-bc-s1", "seed": 1, "bc": 3.0}])
+    no_block = _revision(registry, YOEO_ID, out / RUNS[1], "nonparametric")
+    other_data = _revision(registry, YOEO_ID, out / RUNS[1], "nonparametric", yoeo_seed,
+                           dataset={"id": "yoeo-gen/hopper/expert-v0", "sha256": "0" * 64})
+    other_algorithm = _revision(registry, YOEO_ID, out / RUNS[1], "nonparametric", yoeo_seed, algorithm="bc")
+    assert (good, no_block, other_data, other_algorithm) == tuple(f"{YOEO_ID}@r{i}" for i in range(1, 5))
+    walker = tmp_path / "walker"  # this suite's YOEO evaluations on another environment
+    shutil.copytree(out, walker)
+    for path in (walker / RUNS[0] / "eval").glob("*.json"):
+        payload = json.loads(path.read_text())
+        if "task" in payload:
+            path.write_text(json.dumps({**payload, "task": "Walker2d-v5"}))
+    before = _files(registry)
+    seed0 = [RUNS[0], RUNS[2]]
+    cases = [
+        (out, seed0, ["yoeo/walker2d-medium-gen@r1"], r"yoeo/walker2d-medium-gen@r1: this suite does not publish "
+                                                      r"yoeo/walker2d-medium-gen \(it publishes .*-gen-bc, .*-gen\)"),
+        (out, seed0, [f"{YOEO_ID}@r9"], rf"{YOEO_ID}@r9: no such revision .*has revisions r1, r2, r3, r4"),
+        (out, seed0, [no_block], rf"{no_block}: the revision has no per-seed scores"),
+        (out, seed0, [other_data], rf"{other_data}: its dataset is 'yoeo-gen/hopper/expert-v0', this suite's is "
+                                   rf"'{DATASET_ID}'"),
+        (out, seed0, [other_algorithm], rf"{other_algorithm}: its algorithm is 'bc', this suite's is 'yoeo'"),
+        (walker, seed0, [good], rf"{good}: its env id is 'Hopper-v5', this suite's is 'Walker2d-v5'"),
+        (out, RUNS[:3], [good], rf"training seed 1 is in this suite \(run '{RUNS[1]}'\) and in {good} \(run "
+                                r"'old-hopper-yoeo-s1'\)"),
+        (out, seed0, [good, good], rf"{good} is given twice"),
+    ]
+    for suite_dir, runs, merge, message in cases:
+        # the BC id's merge is fine and comes first: it is not published either
+        with pytest.raises(SuiteEvalError, match=message):
+            publish_suite(suite_dir, registry, runs=runs, merge_seeds_from=[good_bc, *merge])
+        assert _files(registry) == before, message
+    assert main(["suite-publish", str(out), "--registry", str(registry), "--runs", *seed0,
+                 "--merge-seeds-from", f"{YOEO_ID}@r9"]) == 2
+    assert "no such revision" in capsys.readouterr().err
+    assert _files(registry) == before

@@ -59,13 +59,17 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         description="For every finished run: the scores of its evaluated snapshots (yoeo suite-evaluate "
                     "--snapshots) and of its final checkpoint against the steps of its last stage (YOEO: stage "
                     "2), the best score and the first step within two standard errors of it; a table, JSON and "
-                    "a plot (PNG).")
+                    "a plot (PNG). With several seeds of a dataset (--include-json adds those of other suites), "
+                    "their mean ± std at the steps they share and of their final checkpoints.")
     p.add_argument("out", nargs="+", help="train-suite directories")
     p.add_argument("--storage-dtype", default="float32", choices=list(STORAGE_DTYPES),
                    help="whose final evaluations end each curve: float16 (the float16 copies, scored as the "
                         "float16 snapshots are) or float32")
     p.add_argument("--out-json", default=None, help="write the curves as JSON here")
     p.add_argument("--out-png", default=None, help="write the plot (PNG) here")
+    p.add_argument("--include-json", nargs="+", default=[], metavar="FILE",
+                   help="also the curves of earlier --out-json files (seeds trained in other suites); a curve of the "
+                        "same suite, run and policy appears once, the suites' own first")
     p.set_defaults(func=cmd_suite_curve)
 
     p = subparsers.add_parser(
@@ -81,6 +85,10 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--storage-dtype", default="float32", choices=list(STORAGE_DTYPES),
                    help="with --slim: float16 publishes each run's float16 copy (half the size) with that copy's "
                         "own evaluations (yoeo suite-evaluate --storage-dtype float16)")
+    p.add_argument("--merge-seeds-from", nargs="+", default=[], metavar="ID[@REV]",
+                   help="earlier revisions of ids this suite publishes (e.g. yoeo/hopper-medium-gen@r3; without @REV "
+                        "the latest) whose training seeds, trained in another session, join this suite's in the new "
+                        "revision's scores, mean and model card")
     p.set_defaults(func=cmd_suite_publish)
 
 
@@ -122,7 +130,7 @@ def cmd_suite_report(args: argparse.Namespace) -> int:
 def cmd_suite_curve(args: argparse.Namespace) -> int:
     from .suite_curve import build_curves, write_curves
 
-    curves = build_curves(args.out, storage_dtype=args.storage_dtype)
+    curves = build_curves(args.out, storage_dtype=args.storage_dtype, include_json=args.include_json)
     print(curves.table())
     for path in write_curves(curves, args.out_json, args.out_png):
         print(f"wrote {path}", file=sys.stderr)
@@ -133,6 +141,6 @@ def cmd_suite_publish(args: argparse.Namespace) -> int:
     from .suite_publish import publish_suite, published_table
 
     published = publish_suite(args.out, args.registry, org=args.org, slim=args.slim, runs=args.runs,
-                              storage_dtype=args.storage_dtype)
+                              storage_dtype=args.storage_dtype, merge_seeds_from=args.merge_seeds_from)
     print(published_table(published))
     return 0

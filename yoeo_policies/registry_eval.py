@@ -127,8 +127,6 @@ def rescore_registry(
     Raises:
         ValueError: an unknown kind, an id or task the registry does not hold, or ``episodes < 1``.
     """
-    import torch
-
     from evaluation import evaluate_many, get_task
     from .registry import Registry, load_policy, shipped_registry_dir
 

@@ -17,18 +17,29 @@ the paper's numbers for the corresponding D4RL dataset. Publishing again publish
 revision already holds the same checkpoint and the same results (a revision is never overwritten; new results or
 a retrained checkpoint become the next revision).
 
+Seeds of one dataset trained in different sessions (different suites) are published together with
+``merge_seeds_from`` (``--merge-seeds-from ID[@REV]``): the seed records of an earlier revision of the same id are
+added to the new revision's ``suite.seeds`` and its mean and spread. A merged record keeps its run name and says
+where it came from (``"from": "yoeo/hopper-medium-gen@r3"``; records of this suite have no ``from``) and with what
+it was evaluated (``options``, ``storage_dtype``); once seeds are merged every record names the sha256 of the data
+it was trained on (``dataset_sha256``: data regenerated from the same recipe on another machine differ in it), and
+the model card says which seeds come from which revision, which data and which evaluation.
+
     yoeo suite-publish runs/ --registry ~/.cache/yoeo-policies/registry --org yoeo --slim
+    yoeo suite-publish runs/s19 --registry R --slim --storage-dtype float16 \
+        --merge-seeds-from yoeo/hopper-medium-gen@r3 yoeo/hopper-medium-gen-bc@r2
 """
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import PurePath
 from typing import Any, Mapping, Sequence
 
-from .registry import Registry, RegistryEntry
-from .suite_eval import SuiteEvalError, SuiteRun, read_eval, read_suite
+from .registry import PolicyId, PolicyNotFoundError, Registry, RegistryEntry, parse_policy_id
+from .suite_eval import SUITE_POLICY_KINDS, SuiteEvalError, SuiteRun, read_eval, read_suite
 from .suite_report import PAPER_TABLE1, SeedStat, d4rl_name, published_name
 
 #: The policy ``load_policy(id)`` gives for each algorithm's published id.
@@ -93,13 +104,26 @@ def _group(runs: Sequence[SuiteRun]) -> dict[tuple[str, str], list[tuple[SuiteRu
     return groups
 
 
+def _dataset_sha(payloads: Mapping[str, Mapping[str, Any]]) -> str | None:
+    """The sha256 of the data a run was trained on, as its evaluations record it."""
+    for payload in payloads.values():
+        sha = (((payload.get("suite_eval") or {}).get("dataset")) or {}).get("sha256")
+        if sha:
+            return str(sha)
+    return None
+
+
 def _suite_block(members: Sequence[tuple[SuiteRun, dict[str, dict[str, Any]]]], chosen: SuiteRun,
-                 source_files: Mapping[str, Any], slim: bool) -> dict[str, Any]:
+                 source_files: Mapping[str, Any], slim: bool,
+                 merged: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
     """What ``suite`` of the published ``eval_results.json`` records (the storage dtype only when not float32, so
-    that float32 publications compare equal to those made before float16 storage existed)."""
+    that float32 publications compare equal to those made before float16 storage existed). ``merged``: seed
+    records of earlier revisions (:func:`_merged_records`); with them every record names its data's sha256."""
     kinds = chosen.policy_kinds
-    seeds = [{"run": run.name, "seed": run.seed, **{kind: _score(payloads.get(kind)) for kind in kinds}}
-             for run, payloads in sorted(members, key=lambda m: (m[0].seed, m[0].name))]
+    seeds = [{"run": run.name, "seed": run.seed, **{kind: _score(payloads.get(kind)) for kind in kinds},
+              **({"dataset_sha256": _dataset_sha(payloads)} if merged else {})}
+             for run, payloads in members]
+    seeds = sorted([*seeds, *(dict(record) for record in merged)], key=lambda s: (s["seed"], s["run"]))
     summary = {}
     for kind in kinds:
         values = [s[kind] for s in seeds if s[kind] is not None]
@@ -112,28 +136,164 @@ def _suite_block(members: Sequence[tuple[SuiteRun, dict[str, dict[str, Any]]]], 
             **({"storage_dtype": chosen.storage_dtype} if chosen.storage_dtype != "float32" else {})}
 
 
+def _merged_records(registry: Registry, pid: PolicyId, members: Sequence[tuple[SuiteRun, dict[str, dict[str, Any]]]],
+                    dataset: str, algorithm: str, env_id: str | None) -> tuple[str, list[dict[str, Any]]]:
+    """The seed records of the earlier revision ``pid`` to merge into this suite's: ``(its id with revision,
+    records)``, each record with ``from``, ``options``, ``storage_dtype`` and ``dataset_sha256`` (those it carries
+    already, from an earlier merge, are kept).
+
+    Raises:
+        SuiteEvalError: no such revision, a revision without per-seed scores, one of another dataset, environment
+            or algorithm, or a seed this suite trained too.
+    """
+    try:
+        entry = registry.resolve(pid)
+    except PolicyNotFoundError as exc:
+        raise SuiteEvalError(f"--merge-seeds-from {pid}: no such revision ({exc})") from exc
+    label = str(entry.id)
+    results = entry.read_eval_results() or {}
+    block = results.get("suite")
+    records = block.get("seeds") if isinstance(block, Mapping) else None
+    if not isinstance(records, list) or not records:
+        raise SuiteEvalError(f"--merge-seeds-from {label}: the revision has no per-seed scores (no `suite` block with "
+                             "`seeds` in its eval_results.json: it was not published by `yoeo suite-publish`)")
+    evaluated = results.get("suite_eval") or {}
+    theirs = {"dataset": ((evaluated.get("dataset") or {}).get("id")) or entry.dataset,
+              "env id": results.get("task") or entry.task,
+              "algorithm": evaluated.get("algorithm") or ("bc" if block.get("default_kind") == "bc" else "yoeo")}
+    ours = {"dataset": dataset, "env id": env_id, "algorithm": algorithm}
+    for what in ours:
+        if theirs[what] != ours[what]:
+            raise SuiteEvalError(f"--merge-seeds-from {label}: its {what} is {theirs[what]!r}, this suite's is "
+                                 f"{ours[what]!r}; only seeds of the same {what} can be merged")
+    own = {run.seed: run.name for run, _ in members}
+    sha = ((evaluated.get("dataset") or {}).get("sha256"))
+    out = []
+    for record in records:
+        if not isinstance(record, Mapping) or not isinstance(record.get("seed"), int) or "run" not in record:
+            raise SuiteEvalError(f"--merge-seeds-from {label}: malformed seed record {record!r}")
+        if record["seed"] in own:
+            hint = (f" (without a revision the latest, {label}, is merged: name the earlier one, {pid.repo_id}@rN)"
+                    if pid.wants_latest else "")
+            raise SuiteEvalError(f"--merge-seeds-from {label}: training seed {record['seed']} is in this suite (run "
+                                 f"{own[record['seed']]!r}) and in {label} (run {record['run']!r}); a seed can be "
+                                 f"listed once{hint}")
+        out.append({"run": record["run"], "seed": record["seed"],
+                    **{kind: record.get(kind) for kind in SUITE_POLICY_KINDS[algorithm]},
+                    "from": record.get("from") or label,
+                    "options": record.get("options", block.get("options")),
+                    "storage_dtype": record.get("storage_dtype", block.get("storage_dtype", "float32")),
+                    "dataset_sha256": record.get("dataset_sha256", sha)})
+    return label, out
+
+
+def _merge_plan(merge_seeds_from: Sequence[str], policy_ids: Sequence[str]) -> dict[str, list[PolicyId]]:
+    """``policy id -> [earlier revisions to merge]``.
+
+    Raises:
+        SuiteEvalError: a malformed id, or one this suite does not publish.
+    """
+    plan: dict[str, list[PolicyId]] = {}
+    for text in merge_seeds_from:
+        try:
+            pid = parse_policy_id(text)
+        except ValueError as exc:
+            raise SuiteEvalError(f"--merge-seeds-from {text!r}: {exc}") from exc
+        if pid.repo_id not in policy_ids:
+            raise SuiteEvalError(f"--merge-seeds-from {text}: this suite does not publish {pid.repo_id} (it publishes "
+                                 f"{', '.join(policy_ids) or 'nothing'}); seeds are merged into the same id only")
+        plan.setdefault(pid.repo_id, []).append(pid)
+    return plan
+
+
+def _seeds_text(records: Sequence[Mapping[str, Any]]) -> str:
+    """``seeds 0, 2 (this suite) and 1 (`yoeo/x@r3`)``: training seeds by where their records come from."""
+    sources: dict[str, list[str]] = {}
+    for record in records:
+        source = f"`{record['from']}`" if record.get("from") else "this suite"
+        sources.setdefault(source, []).append(str(record["seed"]))
+    parts = [f"{', '.join(seeds)} ({source})" for source, seeds in sources.items()]
+    return ("seed " if len(records) == 1 else "seeds ") + " and ".join(parts)
+
+
+def _evaluation_text(options: Mapping[str, Any], storage_dtype: str | None) -> str:
+    limit = f", episode limit {options['max_episode_steps']}" if options.get("max_episode_steps") else ""
+    weights = f", {storage_dtype} weights" if storage_dtype and storage_dtype != "float32" else ""
+    return (f"{options.get('episodes')} episodes on the `{options.get('backend')}` backend, episode i reset with "
+            f"seed {options.get('seed')} + i{limit}{weights}")
+
+
+def _evaluation_of(record: Mapping[str, Any], block: Mapping[str, Any]) -> tuple[Mapping[str, Any], str]:
+    """A seed record's evaluation options and storage dtype: a merged record's own, else the suite block's."""
+    if record.get("from"):
+        return record.get("options") or {}, str(record.get("storage_dtype") or "float32")
+    return block.get("options") or {}, str(block.get("storage_dtype", "float32"))
+
+
+def _grouped(records: Sequence[Mapping[str, Any]], key: Any) -> list[list[Mapping[str, Any]]]:
+    groups: dict[str, list[Mapping[str, Any]]] = {}
+    for record in records:
+        groups.setdefault(json.dumps(key(record), sort_keys=True), []).append(record)
+    return list(groups.values())
+
+
+def _merge_notes(block: Mapping[str, Any], dataset: str) -> list[str]:
+    """What the card says of seeds merged from earlier revisions: where their scores come from, how each seed was
+    evaluated where that differs, and which data each seed was trained on."""
+    records = block["seeds"]
+    lines = ["", f"Seeds whose *from* names a revision were trained and evaluated in an earlier session and published "
+                 "there; their scores are that revision's (`suite.seeds` of its `eval_results.json`). The mean ± std "
+                 f"is over all {len(records)} seeds."]
+    evaluations = _grouped(records, lambda r: _evaluation_of(r, block))
+    if len(evaluations) > 1:
+        parts = [f"{_seeds_text(group)}: {_evaluation_text(*_evaluation_of(group[0], block))}" for group in evaluations]
+        lines += ["", "The seeds were not all evaluated alike, so their scores compare only roughly: "
+                      + "; ".join(parts) + "."]
+    data = _grouped(records, lambda r: r.get("dataset_sha256"))
+    if len(data) == 1:
+        sha = data[0][0].get("dataset_sha256")
+        lines += ["", f"All {len(records)} seeds were trained on the same data: `{dataset}`, sha256 `{sha}`."]
+    else:
+        parts = [f"{_seeds_text(group)} on sha256 `{group[0].get('dataset_sha256') or 'unrecorded'}`"
+                 for group in data]
+        lines += ["", f"The seeds were not all trained on the same data: `{dataset}` was made more than once by the "
+                      "same recipe (made on another machine, its floating-point values and so its sha256 differ): "
+                      + "; ".join(parts) + "."]
+    return lines
+
+
+def _alike(block: Mapping[str, Any]) -> bool:
+    """Every seed record was evaluated with the suite block's options and storage dtype."""
+    return len(_grouped(block["seeds"], lambda r: _evaluation_of(r, block))) == 1
+
+
 def _card_notes(block: Mapping[str, Any], dataset: str, algorithm: str) -> list[str]:
     kinds = list(block["summary"])
+    merged = any(seed.get("from") for seed in block["seeds"])
     lines = ["## Suite results (all training seeds)", "",
              f"Published: the checkpoint of run `{block['published_run']}` (training seed {block['published_seed']}, "
-             "the lowest seed of the suite); `eval_results.json` holds its evaluation of the default policy. "
+             f"the lowest seed of {'this' if merged else 'the'} suite); `eval_results.json` holds its evaluation of "
+             "the default policy. "
              "D4RL-normalised scores, each seed's mean over its evaluation episodes:", "",
-             "| run | seed | " + " | ".join(_KIND_LABELS[k] for k in kinds) + " |",
-             "|---|---|" + "---|" * len(kinds)]
+             "| run | seed | " + ("from | " if merged else "") + " | ".join(_KIND_LABELS[k] for k in kinds) + " |",
+             "|---|---|" + "---|" * (len(kinds) + merged)]
     for seed in block["seeds"]:
         cells = ["-" if seed[k] is None else f"{seed[k]:.1f}" for k in kinds]
-        lines.append(f"| `{seed['run']}` | {seed['seed']} | " + " | ".join(cells) + " |")
+        source = (f"`{seed['from']}` | " if seed.get("from") else "this suite | ") if merged else ""
+        lines.append(f"| `{seed['run']}` | {seed['seed']} | {source}" + " | ".join(cells) + " |")
     cells = []
     for kind in kinds:
         stat = block["summary"][kind]
         spread = "" if stat["std"] is None else f" ± {stat['std']:.1f}"
         cells.append("-" if stat["mean"] is None else f"**{stat['mean']:.1f}{spread}** (n={stat['n']})")
-    lines.append("| mean ± std over seeds | | " + " | ".join(cells) + " |")
+    lines.append("| mean ± std over seeds | | " + ("| " if merged else "") + " | ".join(cells) + " |")
     options = block.get("options") or {}
-    if options:
+    if options and (not merged or _alike(block)):
         limit = f", episode limit {options['max_episode_steps']}" if options.get("max_episode_steps") else ""
         lines += ["", f"Evaluation: {options.get('episodes')} episodes per seed on the `{options.get('backend')}` "
                       f"backend, episode i reset with seed {options.get('seed')} + i{limit}."]
+    if merged:
+        lines += _merge_notes(block, dataset)
     name = d4rl_name(dataset)
     paper = PAPER_TABLE1.get(name) if name else None
     if paper is not None:
@@ -156,6 +316,7 @@ def publish_suite(
     slim: bool = False,
     runs: Sequence[str] | None = None,
     storage_dtype: str = "float32",
+    merge_seeds_from: Sequence[str] = (),
 ) -> list[PublishedPolicy]:
     """Publish one YOEO and one BC id per evaluated dataset of a suite (see the module docstring).
 
@@ -168,9 +329,14 @@ def publish_suite(
         runs: only these runs (default: every evaluated run).
         storage_dtype: ``"float16"`` (with ``slim``) publishes each run's float16 copy with that copy's own
             evaluations (``yoeo suite-evaluate --storage-dtype float16`` makes both).
+        merge_seeds_from: earlier revisions (``org/name@rN``; without a revision the latest) of ids this suite
+            publishes, whose seed records join the new revision's (see the module docstring).
 
     Raises:
-        SuiteEvalError: not a suite directory, unknown runs, or nothing evaluated to publish.
+        SuiteEvalError: not a suite directory, unknown runs, or nothing evaluated to publish; a revision to merge
+            that does not exist, has no per-seed scores, is of another dataset, environment or algorithm, or of
+            an id this suite does not publish; a training seed listed both here and in a merged revision (or in
+            two merged ones). Nothing is published then.
         RegistryError / CheckpointError / InvalidEvalResultsError: what :meth:`Registry.publish` raises.
     """
     from .checkpoint import read_config
@@ -192,7 +358,8 @@ def publish_suite(
         raise SuiteEvalError(f"nothing to publish in {out_dir}: no run has evaluation results{of_copy} (run `yoeo "
                              f"suite-evaluate {out_dir}{flag}` first)")
     registry = Registry(registry_dir)
-    published: list[PublishedPolicy] = []
+    # everything is read and checked before anything is published: a refused merge leaves the registry as it was
+    planned = []
     for (dataset, algorithm), members in sorted(groups.items()):
         default = DEFAULT_KIND[algorithm]
         candidates = [m for m in members if default in m[1]]
@@ -200,10 +367,31 @@ def publish_suite(
             raise SuiteEvalError(f"dataset {dataset!r} ({algorithm}): no run has an evaluation of its default "
                                  f"policy ({default}); run `yoeo suite-evaluate {out_dir}`")
         chosen, payloads = min(candidates, key=lambda m: (m[0].seed, m[0].name))
-        source_files = read_config(chosen.checkpoint_dir).get("files") or {}
-        block = _suite_block(members, chosen, source_files, slim)
         name = published_name(dataset) + ("-bc" if algorithm == "bc" else "")
-        policy_id = f"{org}/{name}"
+        planned.append((dataset, algorithm, members, chosen, payloads, f"{org}/{name}"))
+    merges = _merge_plan(merge_seeds_from, [item[-1] for item in planned])
+    prepared = []
+    for dataset, algorithm, members, chosen, payloads, policy_id in planned:
+        merged: list[dict[str, Any]] = []
+        sources: dict[int, str] = {}
+        for pid in merges.get(policy_id, []):
+            label, records = _merged_records(registry, pid, members, dataset, algorithm,
+                                             payloads[DEFAULT_KIND[algorithm]].get("task"))
+            if label in sources.values():
+                raise SuiteEvalError(f"--merge-seeds-from: {label} is given twice")
+            for record in records:
+                if record["seed"] in sources:
+                    raise SuiteEvalError(f"--merge-seeds-from: training seed {record['seed']} is in both "
+                                         f"{sources[record['seed']]} and {label} (run {record['run']!r}); a seed can "
+                                         "be listed once")
+                sources[record["seed"]] = label
+            merged += records
+        source_files = read_config(chosen.checkpoint_dir).get("files") or {}
+        block = _suite_block(members, chosen, source_files, slim, merged)
+        prepared.append((dataset, algorithm, chosen, payloads, policy_id, block))
+    published: list[PublishedPolicy] = []
+    for dataset, algorithm, chosen, payloads, policy_id, block in prepared:
+        default = DEFAULT_KIND[algorithm]
         seeds = tuple(s["seed"] for s in block["seeds"])
         latest = registry.find(policy_id)
         if latest is not None and _same(latest, block):
