@@ -21,7 +21,9 @@ def test_rescoring_a_shipped_policy_on_its_recorded_backend_gives_its_recorded_e
     first_two = [episode["return"] for episode in recorded["episodes"][:2]]  # same seeds 0 and 1, same simulator
     assert row.mean_return == pytest.approx(sum(first_two) / 2, rel=1e-9)
     assert row.kind == "bc" and row.task == "Hopper-v5" and row.episodes == 2 and row.backend == "gymnasium"
-    assert row.recorded == pytest.approx(recorded["suite"]["seeds"][0]["bc"])
+    suite = recorded["suite"]
+    (published,) = [seed for seed in suite["seeds"] if seed["seed"] == suite["published_seed"]]
+    assert row.recorded == pytest.approx(published["bc"])
     assert row.difference == pytest.approx(row.score - row.recorded)
     assert BC_ID in report.table()
     report.save(tmp_path / "rescored.json")

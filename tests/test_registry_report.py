@@ -22,10 +22,10 @@ def copy_policies(root: Path, *names: str) -> Path:
     return root
 
 
-def published_scores(name: str) -> dict:
+def published_seeds(name: str) -> list[dict]:
     policy = SHIPPED / "yoeo" / name
     revision = (policy / "latest").read_text().strip()
-    return json.loads((policy / revision / "eval_results.json").read_text())["suite"]["seeds"][0]
+    return json.loads((policy / revision / "eval_results.json").read_text())["suite"]["seeds"]
 
 
 def test_rows_hold_the_published_seed_scores_steps_and_the_data_score(tmp_path: Path) -> None:
@@ -33,10 +33,11 @@ def test_rows_hold_the_published_seed_scores_steps_and_the_data_score(tmp_path: 
     report = build_registry_report(root)
     assert [row.d4rl for row in report.rows] == ["hopper-medium", "walker2d-random"]
     hopper, walker = report.rows
-    yoeo, bc = published_scores("hopper-medium-gen"), published_scores("hopper-medium-gen-bc")
-    assert hopper.actor.values == (pytest.approx(yoeo["actor"]),)
-    assert hopper.nonparametric.values == (pytest.approx(yoeo["nonparametric"]),)
-    assert hopper.bc.values == (pytest.approx(bc["bc"]),)
+    yoeo, bc = published_seeds("hopper-medium-gen"), published_seeds("hopper-medium-gen-bc")
+    assert hopper.actor.values == tuple(pytest.approx(seed["actor"]) for seed in yoeo)
+    assert hopper.nonparametric.values == tuple(pytest.approx(seed["nonparametric"]) for seed in yoeo)
+    assert hopper.bc.values == tuple(pytest.approx(seed["bc"]) for seed in bc)
+    assert hopper.bc.n == 3  # seed 0 merged from the revision before (yoeo suite-publish --merge-seeds-from)
     assert walker.bc.n == 0 and walker.actor.n == 1  # no BC revision was copied for walker2d-random
     assert hopper.steps == {"yoeo": [[200000, 809000]], "bc": [117400]}
     assert hopper.data_score == pytest.approx(20.0, abs=0.1) and "manifest" in hopper.data_score_source
