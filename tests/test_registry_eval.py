@@ -55,3 +55,17 @@ def test_rescoring_skips_a_policy_it_cannot_load_and_names_why(monkeypatch) -> N
 def test_rescoring_refuses_bad_requests_before_evaluating(options, message) -> None:
     with pytest.raises((ValueError, KeyError), match=message):
         rescore_registry(backend="gymnasium", progress=False, **options)
+
+
+def test_the_command_prints_the_table_and_writes_the_rows(tmp_path, capsys) -> None:
+    from yoeo_policies.cli import main
+
+    out = tmp_path / "rescored.json"
+    assert main(["registry", "evaluate", "--ids", BC_ID, "--kinds", "bc", "--episodes", "1", "--backend",
+                 "gymnasium", "--no-progress", "--out-json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert BC_ID in printed and "recorded (backend, episodes)" in printed
+    rows = json.loads(out.read_text())["rows"]
+    assert [row["kind"] for row in rows] == ["bc"] and rows[0]["episodes"] == 1
+    assert main(["registry", "evaluate", "--ids", "yoeo/no-such-gen", "--backend", "gymnasium"]) == 2
+    assert "no suite-published yoeo/no-such-gen" in capsys.readouterr().err
