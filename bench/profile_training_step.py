@@ -76,6 +76,8 @@ def main() -> None:
                         help="torch's preferred BLAS library for the matmuls (torch.backends.cuda.preferred_blas_library)")
     parser.add_argument("--weight-grad-splits", type=int, nargs="+", default=[1],
                         help="YOEOConfig.weight_grad_splits values to profile (row blocks of the weight gradients)")
+    parser.add_argument("--stage2-gathers", nargs="+", default=["compiled"], choices=["eager", "compiled"],
+                        help="stage 2's batch and Y-levels gathers eager or compiled (ActionValueStep's compile_gathers)")
     parser.add_argument("--steps", type=int, default=20, help="profiled steps per row")
     parser.add_argument("--timed-steps", type=int, default=1000, help="steps timed for each row's wall time")
     parser.add_argument("--json", default=None)
@@ -93,32 +95,34 @@ def main() -> None:
             learner.make_optimizers(capturable=True)
             if not args.no_compile:
                 learner.compile_losses(autotune=autotune)
-            for stage_name, stage in (("stage1", "stage 1"), ("stage2", "stage 2")):
+            stages = [("stage1", "stage 1", None)] + [("stage2", "stage 2", g) for g in args.stage2_gathers]
+            for stage_name, stage, gathers in stages:
                 began = time.perf_counter()
-                step = CapturedStep(training_step(learner, sampler, 100, stage_name), capture=True)
+                compile_gathers = None if gathers is None or args.no_compile else gathers == "compiled"
+                step = CapturedStep(training_step(learner, sampler, 100, stage_name, compile_gathers), capture=True)
                 step()
                 torch.cuda.synchronize()
                 compile_s = time.perf_counter() - began
                 wall_ms = timed(step, args.timed_steps, device)
                 kernels, kernel_us, by_name = kernel_table(step, args.steps)
-                rows.append({"tf32": precision, "autotune": autotune, "blas": blas, "splits": splits, "stage": stage, "wall_ms": wall_ms, "kernels": kernels,
+                rows.append({"tf32": precision, "autotune": autotune, "blas": blas, "splits": splits, "stage": stage, "gathers": gathers or "-", "wall_ms": wall_ms, "kernels": kernels,
                              "kernel_us": kernel_us, "compile_s": compile_s, "gemm_table": learner.gemm_table,
                              "kernels_by_name": by_name})
-                print(f"{stage}, TF32 {precision}, autotune {autotune}: {wall_ms:.3f} ms/step, {kernels} kernels, "
+                print(f"{stage} (gathers {gathers or '-'}), TF32 {precision}, autotune {autotune}: {wall_ms:.3f} ms/step, {kernels} kernels, "
                       f"compiled and captured in {compile_s:.0f} s, gemm table {learner.gemm_table}", flush=True)
                 if args.json:  # after every row, so that a run cut short keeps what it measured
                     with open(args.json, "w") as handle:
                         json.dump({"device": torch.cuda.get_device_name(device), "rows": rows}, handle, indent=2)
     print(f"\nYOEO step profile, {torch.cuda.get_device_name(device)}, torch {torch.__version__}, "
           f"compiled losses: {not args.no_compile}, CUDA graph\n")
-    print("| stage | TF32 | autotuned | BLAS | weight-grad splits | wall ms/step | kernels/step | kernel time us/step | "
+    print("| stage | gathers | TF32 | autotuned | BLAS | weight-grad splits | wall ms/step | kernels/step | kernel time us/step | "
           "gaps us/step |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['stage']} | {r['tf32']} | {r['autotune']} | {r['blas']} | {r['splits']} | {r['wall_ms']:.3f} | {r['kernels']} | {r['kernel_us']:.0f} | "
+        print(f"| {r['stage']} | {r['gathers']} | {r['tf32']} | {r['autotune']} | {r['blas']} | {r['splits']} | {r['wall_ms']:.3f} | {r['kernels']} | {r['kernel_us']:.0f} | "
               f"{r['wall_ms'] * 1e3 - r['kernel_us']:.0f} |")
     for r in rows:
-        print(f"\n{r['stage']}, TF32 {r['tf32']}, autotuned {r['autotune']}, BLAS {r['blas']}, splits {r['splits']}: costliest kernels (us per step, launches per step)")
+        print(f"\n{r['stage']} (gathers {r['gathers']}), TF32 {r['tf32']}, autotuned {r['autotune']}, BLAS {r['blas']}, splits {r['splits']}: costliest kernels (us per step, launches per step)")
         for name, us, n in r["kernels_by_name"][:10]:
             print(f"  {us:7.1f}  x{n:<3} {name[:110]}")
 

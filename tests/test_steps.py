@@ -13,8 +13,8 @@ from safetensors.torch import load_file
 from yoeo_policies import YOEOConfig
 from yoeo_policies.algorithm import YOEOLearner
 from yoeo_policies.data import contextual_bandit_dataset
-from yoeo_policies.data.nstep import NStepSampler
-from yoeo_policies.steps import ActionValueStep, ValueStep, training_step
+from yoeo_policies.data.nstep import NStepBatch, NStepSampler
+from yoeo_policies.steps import ActionValueStep, ValueStep, gather_stage2_batch, training_step
 from yoeo_policies.trainer import YOEORun
 
 STEPS = 6
@@ -71,6 +71,27 @@ def test_the_steps_make_the_learners_own_updates(bandit):
         torch.testing.assert_close(ours_state[key], direct_state[key], rtol=1e-5, atol=1e-6, msg=key)
     with pytest.raises(ValueError, match="unknown YOEO stage"):
         training_step(ours, sampler, 16, "stage3")
+
+
+def test_stage2s_compiled_gathers_are_the_eager_gathers_and_follow_the_learners_compiled_losses(bandit):
+    config = tiny_config()
+    sampler = NStepSampler(bandit, n=1)
+    learner = _learner(config)
+    assert not ActionValueStep(learner, sampler, 16).compile_gathers
+    learner.compile_losses()
+    step = ActionValueStep(learner, sampler, 16)
+    assert step.compile_gathers and training_step(learner, sampler, 16, "stage2", compile_gathers=False)._gather \
+        is gather_stage2_batch
+    torch.manual_seed(3)
+    indices = sampler.draw_indices(16, 2)
+    assert indices.shape == (2, 16) and int(indices.max()) < sampler.num_states
+    got_batch, got_levels = step._gather(sampler, step.value_levels, indices)
+    want_batch, want_levels = gather_stage2_batch(sampler, step.value_levels, indices)
+    assert torch.equal(got_levels, want_levels) and got_levels.shape == (2, 16, 3)
+    for field in NStepBatch._fields:
+        assert torch.equal(getattr(got_batch, field), getattr(want_batch, field)), field
+    torch.manual_seed(3)
+    assert torch.equal(sampler.sample(16, 2).indices, indices)
 
 
 def test_stage2_builds_its_table_at_the_start_and_on_resume_keeps_it_out_of_the_resume_point_and_frees_it(

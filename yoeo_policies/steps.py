@@ -10,7 +10,7 @@ import torch
 
 from .algorithm import YOEOLearner, lookup_value_levels
 from .capture import StepFn
-from .data.nstep import NStepSampler
+from .data.nstep import NStepBatch, NStepSampler
 
 STAGES = ("stage1", "stage2")
 
@@ -26,6 +26,14 @@ class ValueStep:
         return self.learner.value_step(self.sampler.sample(self.batch_size, self.members))
 
 
+def gather_stage2_batch(
+    sampler: NStepSampler, value_levels: torch.Tensor, indices: torch.Tensor
+) -> tuple[NStepBatch, torch.Tensor]:
+    """The tuples at ``indices`` and their rows of a :meth:`~yoeo_policies.algorithm.YOEOLearner.stage2_value_levels`
+    table: the two gathers of a stage-2 step, which :class:`ActionValueStep` compiles into one region."""
+    return sampler.gather(indices), lookup_value_levels(value_levels, indices)
+
+
 class ActionValueStep:
     """Stage 2: one update of Q and the actor on ``batch_size`` tuples per Q member.
 
@@ -33,20 +41,34 @@ class ActionValueStep:
     (:meth:`~yoeo_policies.algorithm.YOEOLearner.stage2_value_levels`), and each step gathers its batch's rows
     from that table (``value_levels``) instead of running Y. Build the step after Y's last update; the table lives
     as long as the step does.
+
+    ``compile_gathers`` (default: whether the learner's losses are compiled) compiles the batch's row gather and
+    the levels lookup (:func:`gather_stage2_batch`) with ``torch.compile``, so that Inductor fuses them, with
+    ``next_action_valid``'s comparison, instead of three eager kernels. The gathered values are the same.
     """
 
-    def __init__(self, learner: YOEOLearner, sampler: NStepSampler, batch_size: int) -> None:
+    def __init__(
+        self, learner: YOEOLearner, sampler: NStepSampler, batch_size: int, compile_gathers: bool | None = None
+    ) -> None:
         self.learner, self.sampler, self.batch_size = learner, sampler, batch_size
         self.members = learner.config.action_value.ensemble_size
         self.value_levels = learner.stage2_value_levels(sampler)
+        self.compile_gathers = learner.losses_compiled if compile_gathers is None else compile_gathers
+        self._gather = (torch.compile(gather_stage2_batch, dynamic=False) if self.compile_gathers
+                        else gather_stage2_batch)
 
     def __call__(self) -> dict[str, torch.Tensor]:
-        batch = self.sampler.sample(self.batch_size, self.members)
-        return self.learner.action_value_step(batch, lookup_value_levels(self.value_levels, batch.indices))
+        draws = self.sampler.draw_indices(self.batch_size, self.members)
+        batch, value_levels = self._gather(self.sampler, self.value_levels, draws)
+        return self.learner.action_value_step(batch, value_levels)
 
 
-def training_step(learner: YOEOLearner, sampler: NStepSampler, batch_size: int, stage: str) -> StepFn:
+def training_step(
+    learner: YOEOLearner, sampler: NStepSampler, batch_size: int, stage: str, compile_gathers: bool | None = None
+) -> StepFn:
     """The update of ``stage`` (``"stage1"`` or ``"stage2"``) on batches of ``batch_size`` per member.
+
+    ``compile_gathers``: stage 2's, see :class:`ActionValueStep`.
 
     Building the stage-2 step evaluates Y over the whole dataset (see :class:`ActionValueStep`); do it under the
     matmul precision the steps run with.
@@ -54,5 +76,5 @@ def training_step(learner: YOEOLearner, sampler: NStepSampler, batch_size: int, 
     if stage == "stage1":
         return ValueStep(learner, sampler, batch_size)
     if stage == "stage2":
-        return ActionValueStep(learner, sampler, batch_size)
+        return ActionValueStep(learner, sampler, batch_size, compile_gathers)
     raise ValueError(f"unknown YOEO stage {stage!r}; known: {STAGES}")

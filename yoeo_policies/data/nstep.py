@@ -270,10 +270,16 @@ class NStepSampler:
         Only device-side ops (``torch.randint`` and indexing), so the call can be captured in a CUDA graph. With
         ``generator=None`` torch's default generator for the device is used.
         """
+        return self.gather(self.draw_indices(batch_size, ensemble_size, generator))
+
+    def draw_indices(
+        self, batch_size: int, ensemble_size: int = 1, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """The ``(ensemble_size, batch_size)`` start-state indices that :meth:`sample` gathers: uniform draws, with
+        replacement, over the sampled states (device-side, capture-safe)."""
         if batch_size < 1 or ensemble_size < 1:
             raise ValueError(f"batch_size and ensemble_size must be >= 1, got {batch_size}, {ensemble_size}")
         draws = torch.randint(
             self._size, (ensemble_size, batch_size), device=self.device, generator=generator
         )
-        indices = draws if self._samples_all else self.sample_index[draws]
-        return self.gather(indices)
+        return draws if self._samples_all else self.sample_index[draws]
