@@ -76,7 +76,7 @@ def main() -> None:
                         help="torch's preferred BLAS library for the matmuls (torch.backends.cuda.preferred_blas_library)")
     parser.add_argument("--weight-grad-splits", type=int, nargs="+", default=[1],
                         help="YOEOConfig.weight_grad_splits values to profile (row blocks of the weight gradients)")
-    parser.add_argument("--stage2-gathers", nargs="+", default=["compiled"], choices=["eager", "compiled"],
+    parser.add_argument("--stage2-gathers", nargs="+", default=["eager"], choices=["eager", "compiled"],
                         help="stage 2's batch and Y-levels gathers eager or compiled (ActionValueStep's compile_gathers)")
     parser.add_argument("--steps", type=int, default=20, help="profiled steps per row")
     parser.add_argument("--timed-steps", type=int, default=1000, help="steps timed for each row's wall time")
@@ -98,7 +98,7 @@ def main() -> None:
             stages = [("stage1", "stage 1", None)] + [("stage2", "stage 2", g) for g in args.stage2_gathers]
             for stage_name, stage, gathers in stages:
                 began = time.perf_counter()
-                compile_gathers = None if gathers is None or args.no_compile else gathers == "compiled"
+                compile_gathers = gathers == "compiled"
                 step = CapturedStep(training_step(learner, sampler, 100, stage_name, compile_gathers), capture=True)
                 step()
                 torch.cuda.synchronize()

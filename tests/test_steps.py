@@ -73,15 +73,13 @@ def test_the_steps_make_the_learners_own_updates(bandit):
         training_step(ours, sampler, 16, "stage3")
 
 
-def test_stage2s_compiled_gathers_are_the_eager_gathers_and_follow_the_learners_compiled_losses(bandit):
+def test_stage2s_compiled_gathers_are_the_eager_gathers(bandit):
     config = tiny_config()
     sampler = NStepSampler(bandit, n=1)
     learner = _learner(config)
-    assert not ActionValueStep(learner, sampler, 16).compile_gathers
-    learner.compile_losses()
-    step = ActionValueStep(learner, sampler, 16)
-    assert step.compile_gathers and training_step(learner, sampler, 16, "stage2", compile_gathers=False)._gather \
-        is gather_stage2_batch
+    assert training_step(learner, sampler, 16, "stage2")._gather is gather_stage2_batch
+    step = training_step(learner, sampler, 16, "stage2", compile_gathers=True)
+    assert step._gather is not gather_stage2_batch
     torch.manual_seed(3)
     indices = sampler.draw_indices(16, 2)
     assert indices.shape == (2, 16) and int(indices.max()) < sampler.num_states

@@ -96,7 +96,6 @@ class YOEOLearner(nn.Module):
         self._optimizers: dict[str, torch.optim.Optimizer] = {}
         self._optimizer_steps: dict[str, Callable[[], object]] = {}
         self._compiled_updates = False
-        self.losses_compiled = False  # compile_losses ran
         self._capturable = False
         self._ema = _ema_update
         self.gemm_table: str | None = None  # file name of the gemm table the compiled losses use (compile_losses)
@@ -137,7 +136,6 @@ class YOEOLearner(nn.Module):
         self._value_objective = _compile_with_backward(self._value_objective, options)  # type: ignore[method-assign]
         self.action_value_loss = _compile_with_backward(self.action_value_loss, options)  # type: ignore[method-assign]
         self.actor_loss = _compile_with_backward(self.actor_loss, options)  # type: ignore[method-assign]
-        self.losses_compiled = True
         self.compile_updates()
 
     def compile_updates(self) -> None:

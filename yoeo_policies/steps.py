@@ -42,18 +42,19 @@ class ActionValueStep:
     from that table (``value_levels``) instead of running Y. Build the step after Y's last update; the table lives
     as long as the step does.
 
-    ``compile_gathers`` (default: whether the learner's losses are compiled) compiles the batch's row gather and
-    the levels lookup (:func:`gather_stage2_batch`) with ``torch.compile``, so that Inductor fuses them, with
-    ``next_action_valid``'s comparison, instead of three eager kernels. The gathered values are the same.
+    ``compile_gathers`` compiles the batch's row gather and the levels lookup (:func:`gather_stage2_batch`) with
+    ``torch.compile``, so that Inductor fuses them, with ``next_action_valid``'s comparison, instead of three eager
+    kernels; the gathered values are the same. Off by default until a GPU profile shows it pays
+    (``bench/profile_training_step.py --stage2-gathers eager compiled``).
     """
 
     def __init__(
-        self, learner: YOEOLearner, sampler: NStepSampler, batch_size: int, compile_gathers: bool | None = None
+        self, learner: YOEOLearner, sampler: NStepSampler, batch_size: int, compile_gathers: bool = False
     ) -> None:
         self.learner, self.sampler, self.batch_size = learner, sampler, batch_size
         self.members = learner.config.action_value.ensemble_size
         self.value_levels = learner.stage2_value_levels(sampler)
-        self.compile_gathers = learner.losses_compiled if compile_gathers is None else compile_gathers
+        self.compile_gathers = compile_gathers
         self._gather = (torch.compile(gather_stage2_batch, dynamic=False) if self.compile_gathers
                         else gather_stage2_batch)
 
@@ -64,7 +65,7 @@ class ActionValueStep:
 
 
 def training_step(
-    learner: YOEOLearner, sampler: NStepSampler, batch_size: int, stage: str, compile_gathers: bool | None = None
+    learner: YOEOLearner, sampler: NStepSampler, batch_size: int, stage: str, compile_gathers: bool = False
 ) -> StepFn:
     """The update of ``stage`` (``"stage1"`` or ``"stage2"``) on batches of ``batch_size`` per member.
 
