@@ -7,6 +7,8 @@ time per step next to the wall time, then the kernels that cost most. Kernel tim
 means launch gaps dominate and fewer, larger kernels are the way down.
 
     python bench/profile_training_step.py --device cuda --tf32 off on --json prof.json
+    python bench/profile_training_step.py --tf32 on --autotune table --weight-grad-splits 1 4 --split-max-fan-in 16 \
+        --stage2-gathers eager compiled     # issue 2's queued stage-2 changes against the default, one process
 """
 
 from __future__ import annotations
@@ -76,6 +78,9 @@ def main() -> None:
                         help="torch's preferred BLAS library for the matmuls (torch.backends.cuda.preferred_blas_library)")
     parser.add_argument("--weight-grad-splits", type=int, nargs="+", default=[1],
                         help="YOEOConfig.weight_grad_splits values to profile (row blocks of the weight gradients)")
+    parser.add_argument("--split-max-fan-in", type=int, nargs="+", default=[0],
+                        help="YOEOConfig.weight_grad_split_max_fan_in values (0: every layer): with splits > 1, only "
+                             "layers with at most this many inputs split their weight gradients")
     parser.add_argument("--stage2-gathers", nargs="+", default=["eager"], choices=["eager", "compiled"],
                         help="stage 2's batch and Y-levels gathers eager or compiled (ActionValueStep's compile_gathers)")
     parser.add_argument("--steps", type=int, default=20, help="profiled steps per row")
@@ -88,10 +93,12 @@ def main() -> None:
     torch.manual_seed(0)
     sampler = NStepSampler(random_dataset(args.obs_dim, args.act_dim, 200_000), device=device)
     rows = []
-    variants = [(p, a, b, k) for a in args.autotune for p in args.tf32 for b in args.blas for k in args.weight_grad_splits]
-    for precision, autotune, blas, splits in variants:
+    variants = [(p, a, b, k, f) for a in args.autotune for p in args.tf32 for b in args.blas for k in args.weight_grad_splits
+                for f in (args.split_max_fan_in if k > 1 else [0])]
+    for precision, autotune, blas, splits, fan_in in variants:
         with cuda_matmul_tf32(precision == "on"), preferred_blas(blas):
-            learner = YOEOLearner(args.obs_dim, args.act_dim, YOEOConfig(weight_grad_splits=splits)).to(device)
+            config = YOEOConfig(weight_grad_splits=splits, weight_grad_split_max_fan_in=fan_in or None)
+            learner = YOEOLearner(args.obs_dim, args.act_dim, config).to(device)
             learner.make_optimizers(capturable=True)
             if not args.no_compile:
                 learner.compile_losses(autotune=autotune)
@@ -105,7 +112,7 @@ def main() -> None:
                 compile_s = time.perf_counter() - began
                 wall_ms = timed(step, args.timed_steps, device)
                 kernels, kernel_us, by_name = kernel_table(step, args.steps)
-                rows.append({"tf32": precision, "autotune": autotune, "blas": blas, "splits": splits, "stage": stage, "gathers": gathers or "-", "wall_ms": wall_ms, "kernels": kernels,
+                rows.append({"tf32": precision, "autotune": autotune, "blas": blas, "splits": splits if not fan_in else f"{splits} (fan-in <= {fan_in})", "stage": stage, "gathers": gathers or "-", "wall_ms": wall_ms, "kernels": kernels,
                              "kernel_us": kernel_us, "compile_s": compile_s, "gemm_table": learner.gemm_table,
                              "kernels_by_name": by_name})
                 print(f"{stage} (gathers {gathers or '-'}), TF32 {precision}, autotune {autotune}: {wall_ms:.3f} ms/step, {kernels} kernels, "

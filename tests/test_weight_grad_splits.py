@@ -66,3 +66,24 @@ def test_bad_split_counts_are_refused() -> None:
         YOEOConfig(weight_grad_splits=0)
     with pytest.raises(ValueError, match="weight_grad_splits must be an integer >= 1"):
         set_weight_grad_splits(EnsembleMLP(1, 2, (4,), 1), 2.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="weight_grad_split_max_fan_in must be an integer >= 1"):
+        YOEOConfig(weight_grad_split_max_fan_in=0)
+    with pytest.raises(ValueError, match="weight_grad_split_max_fan_in must be an integer >= 1"):
+        set_weight_grad_splits(EnsembleMLP(1, 2, (4,), 1), 2, max_fan_in=True)  # type: ignore[arg-type]
+
+
+def test_a_fan_in_limit_splits_only_the_narrow_layers_and_keeps_the_gradients() -> None:
+    torch.manual_seed(0)
+    plain = EnsembleMLP(3, 14, (32, 32), 1, "swish").double()
+    split = EnsembleMLP(3, 14, (32, 32), 1, "swish").double()
+    split.load_state_dict(plain.state_dict())
+    set_weight_grad_splits(split, 7, max_fan_in=16)
+    assert [layer.weight_grad_splits for layer in split.layers] == [7, 1, 1]  # only the 14-input first layer
+    x = torch.randn(3, 2100, 14, dtype=torch.float64)
+    for net in (plain, split):
+        net(x).square().sum().backward()
+    for split_param, plain_param in zip(split.parameters(), plain.parameters()):
+        torch.testing.assert_close(split_param.grad, plain_param.grad, rtol=1e-10, atol=1e-10)
+    learner = YOEOLearner(11, 3, YOEOConfig(weight_grad_splits=4, weight_grad_split_max_fan_in=16))
+    assert learner.q.net.layers[0].weight_grad_splits == 4 and learner.q.net.layers[1].weight_grad_splits == 1
+    assert learner.actor.net.layers[0].weight_grad_splits == 4

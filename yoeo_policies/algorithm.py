@@ -92,7 +92,7 @@ class YOEOLearner(nn.Module):
         self.value_target = copy.deepcopy(self.value).requires_grad_(False)
         self.q = ActionValueEnsemble(obs_dim, act_dim, qc.ensemble_size, qc.hidden)
         self.actor = DeterministicActor(obs_dim, act_dim, ac.hidden)
-        set_weight_grad_splits(self, config.weight_grad_splits)
+        set_weight_grad_splits(self, config.weight_grad_splits, config.weight_grad_split_max_fan_in)
         self._optimizers: dict[str, torch.optim.Optimizer] = {}
         self._optimizer_steps: dict[str, Callable[[], object]] = {}
         self._compiled_updates = False

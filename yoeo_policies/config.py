@@ -97,6 +97,7 @@ class YOEOConfig:
     compile_autotune: Literal["off", "table", "gemm", "full"] = "table"
     tf32: bool = True  # CUDA float32 matmuls on TF32 tensor cores, as TensorFlow (the authors') does by default
     weight_grad_splits: int = 1  # row blocks of the ensembles' weight-gradient matmuls (GPU occupancy; same maths)
+    weight_grad_split_max_fan_in: int | None = None  # split only layers with at most this many inputs (None: all)
     log_interval: int = 1000  # steps between logged metrics
     snapshot_interval: int = 0  # stage-2 steps between float16 policy snapshots (OUT/snapshots/; 0: none)
     diagnostics_states: int = 5000  # dataset states used for the Monte-Carlo diagnostics
@@ -138,6 +139,9 @@ class YOEOConfig:
             (is_count(self.snapshot_interval), "snapshot_interval must be an integer >= 0 (0: no snapshots)"),
             (isinstance(self.weight_grad_splits, int) and not isinstance(self.weight_grad_splits, bool)
              and self.weight_grad_splits >= 1, "weight_grad_splits must be an integer >= 1"),
+            (self.weight_grad_split_max_fan_in is None or (is_count(self.weight_grad_split_max_fan_in)
+                                                           and self.weight_grad_split_max_fan_in >= 1),
+             "weight_grad_split_max_fan_in must be an integer >= 1 or null (every layer)"),
         ]
         for ok, message in checks:
             if not ok:

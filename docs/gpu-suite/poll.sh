@@ -1,5 +1,5 @@
 # progress of the background jobs: logs, every suite's runs (/tmp/suite*/), the warm-ups, the GPU
-for f in /tmp/warmup.log /tmp/calib.log /tmp/prof_gathers.txt /tmp/suite*.log; do [ -f $f ] && { echo "== $f"; tail -c 3000 $f | tr '\r' '\n' | grep -v '^\s*$' | tail -6; }; done
+for f in /tmp/warmup.log /tmp/calib.log /tmp/prof_split_gathers.txt /tmp/suite*.log; do [ -f $f ] && { echo "== $f"; tail -c 3000 $f | tr '\r' '\n' | grep -v '^\s*$' | tail -6; }; done
 for f in /tmp/warm/*.log; do [ -f $f ] && echo "$f: $(tail -1 $f | cut -c1-120)"; done
 [ -f /tmp/calib.json ] && cat /tmp/calib.json | head -c 600
 python3 - <<'PY'
@@ -15,4 +15,4 @@ for run in sorted(pathlib.Path("/tmp").glob("suite*/*/")):
     print(run.parent.name, run.name, "; ".join(parts), "DONE" if done else "")
 PY
 nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader; date +%T
-[ -n "$OUT" ] && cp /tmp/prof_gathers.* $OUT/ 2>/dev/null; true
+[ -n "$OUT" ] && cp /tmp/prof_split_gathers.* $OUT/ 2>/dev/null; true

@@ -122,13 +122,20 @@ class EnsembleMLP(nn.Module):
         return x.reshape(*lead, x.shape[-1])
 
 
-def set_weight_grad_splits(module: nn.Module, max_splits: int) -> None:
-    """Set ``weight_grad_splits`` of every :class:`EnsembleLinear` in ``module``."""
+def set_weight_grad_splits(module: nn.Module, max_splits: int, max_fan_in: int | None = None) -> None:
+    """Set ``weight_grad_splits`` of every :class:`EnsembleLinear` in ``module``.
+
+    ``max_fan_in``: only layers with at most that many inputs are split (the others get 1), e.g. the first layers,
+    whose few-column weight gradients make few thread blocks over all the batch's rows; ``None``: every layer.
+    """
     if isinstance(max_splits, bool) or not isinstance(max_splits, int) or max_splits < 1:
         raise ValueError(f"weight_grad_splits must be an integer >= 1, got {max_splits!r}")
+    if max_fan_in is not None and (isinstance(max_fan_in, bool) or not isinstance(max_fan_in, int) or max_fan_in < 1):
+        raise ValueError(f"weight_grad_split_max_fan_in must be an integer >= 1 or None, got {max_fan_in!r}")
     for layer in module.modules():
         if isinstance(layer, EnsembleLinear):
-            layer.weight_grad_splits = max_splits
+            narrow = max_fan_in is None or layer.in_features <= max_fan_in
+            layer.weight_grad_splits = max_splits if narrow else 1
 
 
 def kernels_and_biases(module: nn.Module) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
