@@ -88,3 +88,21 @@ def test_many_datasets_are_drawn_in_panels_one_above_the_other(tmp_path: Path) -
     assert two[1] > 1.8 * one[1]  # two panels of 4.2 inches instead of one
     with pytest.raises(ValueError, match="per_panel"):
         report.plot(tmp_path / "none.png", per_panel=0)
+
+
+def test_only_bars_with_a_spread_over_seeds_get_error_bars(tmp_path: Path, monkeypatch) -> None:
+    from matplotlib.container import ErrorbarContainer
+
+    import yoeo_policies.suite_report as suite_report
+
+    figures = []
+    monkeypatch.setattr(suite_report, "write_figure_png", lambda fig, path: figures.append(fig) or Path(path))
+    root = copy_policies(tmp_path / "reg", "hopper-medium-gen", "hopper-medium-gen-bc", "walker2d-random-gen")
+    build_registry_report(root).plot(tmp_path / "t.png")
+    (ax,) = figures[0].axes
+    bars = [c for c in ax.containers if isinstance(c, ErrorbarContainer)]
+    assert len(bars) == 1  # hopper-medium's BC (3 seeds); the one-seed bars have no zero-length caps
+    (segments,) = bars[0].lines[2]
+    (low, high), = [(seg[0][1], seg[1][1]) for seg in segments.get_segments()]
+    bc = build_registry_report(root).rows[0].bc
+    assert high - low == pytest.approx(2 * bc.std)

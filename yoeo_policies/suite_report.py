@@ -247,9 +247,11 @@ class SuiteReport:
                 offset = (k - 1.5) * width
                 values = [get(r) for r in rows]
                 means = [np.nan if m is None else m for m, _ in values]
-                errors = [0.0 if s is None else s for _, s in values]
-                ax.bar(x + offset, means, width, yerr=errors if any(errors) else None, capsize=3, color=color,
-                       label=label if ax is axes[0, 0] else None, error_kw={"elinewidth": 1})
+                ax.bar(x + offset, means, width, color=color, label=label if ax is axes[0, 0] else None)
+                spread = [(xi, m, s) for xi, m, (_, s) in zip(x + offset, means, values) if s]
+                if spread:  # only bars with a spread over seeds get an error bar (n = 1 gets no cap)
+                    xs, ms, ss = zip(*spread)
+                    ax.errorbar(xs, ms, yerr=ss, fmt="none", ecolor="black", elinewidth=1, capsize=3)
                 if paper_field is not None:
                     paper = [np.nan if r.paper is None else getattr(r.paper, paper_field) for r in rows]
                     if not all(math.isnan(v) for v in paper):
