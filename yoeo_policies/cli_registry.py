@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .checkpoint import STORAGE_DTYPES, CheckpointError
+from .text_table import text_table
 
 
 def _registry_errors() -> tuple[type[BaseException], ...]:
@@ -49,11 +50,7 @@ def format_entries(entries: list[Any]) -> str:
     rows = [[f"{entry.id}{' (latest)' if entry.latest else ''}", entry.task or "-", entry.dataset or "-",
              _score(entry), "-" if entry.episodes is None else str(entry.episodes), entry.date or "-",
              str(entry.registry)] for entry in entries]
-    widths = [max(len(row[i]) for row in [header, *rows]) for i in range(len(header))]
-    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)).rstrip(),
-             "  ".join("-" * w for w in widths)]
-    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows]
-    return "\n".join(lines)
+    return "\n".join(text_table(header, rows))
 
 
 def cmd_registry_list(args: argparse.Namespace) -> int:

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from ._io import atomic_write_json
+from .text_table import text_table
 
 #: The policy kinds each algorithm's published revision holds (``load_policy(id, kind=...)``).
 ALGORITHM_KINDS: dict[str, tuple[str, ...]] = {"yoeo": ("actor", "nonparametric"), "bc": ("bc",)}
@@ -90,9 +91,7 @@ class RescoreReport:
             stderr = "" if row.stderr is None else f" ± {row.stderr:.1f}"
             difference = "-" if row.difference is None else f"{row.difference:+.1f}"
             lines.append([row.policy_id, row.kind, row.task, recorded, f"{row.score:.1f}{stderr}", difference])
-        widths = [max(len(r[i]) for r in [header, *lines]) for i in range(len(header))]
-        text = ["  ".join(c.ljust(w) for c, w in zip(header, widths)).rstrip(), "  ".join("-" * w for w in widths)]
-        text += ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in lines]
+        text = text_table(header, lines)
         text += [f"skipped {key}: {reason}" for key, reason in sorted(self.skipped.items())]
         return "\n".join(text)
 
