@@ -172,12 +172,14 @@ def main() -> None:
             with cuda_matmul_tf32(precision == "on"):
                 learner = YOEOLearner(args.obs_dim, args.act_dim, YOEOConfig()).to(device)
                 learner.make_optimizers(capturable=capture)
-                if compiled:
-                    learner.compile_losses()
+                if compiled:  # as the trainer compiles: the config's gemm table, stage 2's gathers on CUDA
+                    learner.compile_losses(autotune=learner.config.compile_autotune)
+                gathers = compiled and device.type == "cuda"
                 name = "yoeo-policies batched" + (" + compiled losses" if compiled else "") + (
+                    f" ({learner.gemm_table})" if compiled and learner.gemm_table else "") + (
                     " + CUDA graph" if capture else " (eager)") + (" + TF32" if precision == "on" else "")
                 for stage, label in (("stage1", "stage 1"), ("stage2", "stage 2")):
-                    step = CapturedStep(training_step(learner, sampler, 100, stage), capture=capture)
+                    step = CapturedStep(training_step(learner, sampler, 100, stage, gathers), capture=capture)
                     add(name, label, timed(step, steps, device))
 
     gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU x{torch.get_num_threads()} threads"

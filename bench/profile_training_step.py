@@ -7,8 +7,8 @@ time per step next to the wall time, then the kernels that cost most. Kernel tim
 means launch gaps dominate and fewer, larger kernels are the way down.
 
     python bench/profile_training_step.py --device cuda --tf32 off on --json prof.json
-    python bench/profile_training_step.py --tf32 on --autotune table --weight-grad-splits 1 4 --split-max-fan-in 16 \
-        --stage2-gathers eager compiled     # issue 2's queued stage-2 changes against the default, one process
+    python bench/profile_training_step.py --tf32 on --autotune table --weight-grad-splits 1 3 --stage2-gathers eager compiled
+    python bench/profile_training_step.py --tf32 on --autotune table --matmul-shapes   # which matmuls run as ATen
 """
 
 from __future__ import annotations
@@ -63,6 +63,23 @@ def kernel_table(step, steps: int) -> tuple[int, float, list[tuple[str, float, i
     return count // steps, total / steps, by_name
 
 
+MATMUL_OPS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm", "aten::matmul")
+
+
+def matmul_shapes(step_fn, steps: int = 3) -> list[tuple[str, str, float, int]]:
+    """The eager ATen matmuls (Inductor's extern kernels, outside the gemm table) of ``steps`` uncaptured calls of
+    ``step_fn``: (op, input shapes, device us per step, calls per step), costliest first. Inductor's own Triton
+    matmuls are not ATen ops and do not appear."""
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA], record_shapes=True) as prof:
+        for _ in range(steps):
+            step_fn()
+        torch.cuda.synchronize()
+    rows = [(e.key, str(e.input_shapes), e.device_time_total / steps, e.count // steps)
+            for e in prof.key_averages(group_by_input_shape=True) if e.key in MATMUL_OPS]
+    return sorted(rows, key=lambda row: -row[2])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda")
@@ -76,15 +93,19 @@ def main() -> None:
                              "and/or with every kernel tuned (max_autotune)")
     parser.add_argument("--blas", nargs="+", default=["default"], choices=["default", "cublas", "cublaslt"],
                         help="torch's preferred BLAS library for the matmuls (torch.backends.cuda.preferred_blas_library)")
-    parser.add_argument("--weight-grad-splits", type=int, nargs="+", default=[1],
-                        help="YOEOConfig.weight_grad_splits values to profile (row blocks of the weight gradients)")
+    parser.add_argument("--weight-grad-splits", type=lambda v: v if v == "auto" else int(v), nargs="+",
+                        default=["auto"], help="YOEOConfig.weight_grad_splits values to profile (row blocks of the "
+                                                "weight gradients; default auto, what training uses: 3 on CUDA)")
     parser.add_argument("--split-max-fan-in", type=int, nargs="+", default=[0],
                         help="YOEOConfig.weight_grad_split_max_fan_in values (0: every layer): with splits > 1, only "
                              "layers with at most this many inputs split their weight gradients")
-    parser.add_argument("--stage2-gathers", nargs="+", default=["eager"], choices=["eager", "compiled"],
-                        help="stage 2's batch and Y-levels gathers eager or compiled (ActionValueStep's compile_gathers)")
+    parser.add_argument("--stage2-gathers", nargs="+", default=["compiled"], choices=["eager", "compiled"],
+                        help="stage 2's batch and Y-levels gathers eager or compiled (ActionValueStep's "
+                             "compile_gathers; the trainer compiles them with the losses on CUDA)")
     parser.add_argument("--steps", type=int, default=20, help="profiled steps per row")
     parser.add_argument("--timed-steps", type=int, default=1000, help="steps timed for each row's wall time")
+    parser.add_argument("--matmul-shapes", action="store_true",
+                        help="also list each row's eager ATen matmuls with their input shapes (uncaptured steps)")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     device = torch.device(args.device)
@@ -94,7 +115,7 @@ def main() -> None:
     sampler = NStepSampler(random_dataset(args.obs_dim, args.act_dim, 200_000), device=device)
     rows = []
     variants = [(p, a, b, k, f) for a in args.autotune for p in args.tf32 for b in args.blas for k in args.weight_grad_splits
-                for f in (args.split_max_fan_in if k > 1 else [0])]
+                for f in (args.split_max_fan_in if k != 1 else [0])]
     for precision, autotune, blas, splits, fan_in in variants:
         with cuda_matmul_tf32(precision == "on"), preferred_blas(blas):
             config = YOEOConfig(weight_grad_splits=splits, weight_grad_split_max_fan_in=fan_in or None)
@@ -106,15 +127,17 @@ def main() -> None:
             for stage_name, stage, gathers in stages:
                 began = time.perf_counter()
                 compile_gathers = gathers == "compiled"
-                step = CapturedStep(training_step(learner, sampler, 100, stage_name, compile_gathers), capture=True)
+                step_fn = training_step(learner, sampler, 100, stage_name, compile_gathers)
+                step = CapturedStep(step_fn, capture=True)
                 step()
                 torch.cuda.synchronize()
                 compile_s = time.perf_counter() - began
                 wall_ms = timed(step, args.timed_steps, device)
                 kernels, kernel_us, by_name = kernel_table(step, args.steps)
+                shapes = matmul_shapes(step_fn) if args.matmul_shapes else []
                 rows.append({"tf32": precision, "autotune": autotune, "blas": blas, "splits": splits if not fan_in else f"{splits} (fan-in <= {fan_in})", "stage": stage, "gathers": gathers or "-", "wall_ms": wall_ms, "kernels": kernels,
                              "kernel_us": kernel_us, "compile_s": compile_s, "gemm_table": learner.gemm_table,
-                             "kernels_by_name": by_name})
+                             "kernels_by_name": by_name, "aten_matmuls": shapes})
                 print(f"{stage} (gathers {gathers or '-'}), TF32 {precision}, autotune {autotune}: {wall_ms:.3f} ms/step, {kernels} kernels, "
                       f"compiled and captured in {compile_s:.0f} s, gemm table {learner.gemm_table}", flush=True)
                 if args.json:  # after every row, so that a run cut short keeps what it measured
@@ -132,6 +155,10 @@ def main() -> None:
         print(f"\n{r['stage']} (gathers {r['gathers']}), TF32 {r['tf32']}, autotuned {r['autotune']}, BLAS {r['blas']}, splits {r['splits']}: costliest kernels (us per step, launches per step)")
         for name, us, n in r["kernels_by_name"][:10]:
             print(f"  {us:7.1f}  x{n:<3} {name[:110]}")
+        if r["aten_matmuls"]:
+            print("  eager ATen matmuls, uncaptured (us per step, calls per step, input shapes):")
+            for op, shapes, us, n in r["aten_matmuls"]:
+                print(f"  {us:7.1f}  x{n:<3} {op} {shapes}")
 
 
 if __name__ == "__main__":

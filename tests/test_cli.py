@@ -48,6 +48,8 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     written = json.loads((run / "train_config.json").read_text())
     assert written["yoeo"]["value"]["steps"] == 4
     assert written["compiled_losses"] is False  # 4 steps on the CPU: compiling would cost more than it saves
+    assert written["compiled_gathers"] is False and written["weight_grad_splits"] == 1  # GPU-only step options
+    assert written["yoeo"]["weight_grad_splits"] == "auto"
     capsys.readouterr()
     results = tmp_path / "eval.json"
     assert main(["evaluate", str(run), "--episodes", "2", "--backend", "gymnasium", "--out", str(results)]) == 0

@@ -62,8 +62,10 @@ def test_a_learner_with_split_weight_gradients_makes_the_same_updates() -> None:
 
 
 def test_bad_split_counts_are_refused() -> None:
-    with pytest.raises(ValueError, match="weight_grad_splits must be an integer >= 1"):
+    with pytest.raises(ValueError, match="weight_grad_splits must be 'auto' or an integer >= 1"):
         YOEOConfig(weight_grad_splits=0)
+    with pytest.raises(ValueError, match="weight_grad_splits must be 'auto' or an integer >= 1"):
+        YOEOConfig(weight_grad_splits="cuda")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="weight_grad_splits must be an integer >= 1"):
         set_weight_grad_splits(EnsembleMLP(1, 2, (4,), 1), 2.5)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="weight_grad_split_max_fan_in must be an integer >= 1"):
@@ -87,3 +89,22 @@ def test_a_fan_in_limit_splits_only_the_narrow_layers_and_keeps_the_gradients() 
     learner = YOEOLearner(11, 3, YOEOConfig(weight_grad_splits=4, weight_grad_split_max_fan_in=16))
     assert learner.q.net.layers[0].weight_grad_splits == 4 and learner.q.net.layers[1].weight_grad_splits == 1
     assert learner.actor.net.layers[0].weight_grad_splits == 4
+
+
+def test_auto_splits_resolve_per_device_when_the_optimisers_are_made(monkeypatch) -> None:
+    from yoeo_policies.config import CUDA_WEIGHT_GRAD_SPLITS
+
+    auto = YOEOConfig()
+    assert auto.weight_grad_splits == "auto" and CUDA_WEIGHT_GRAD_SPLITS == 3
+    assert auto.weight_grad_splits_on(torch.device("cuda", 0)) == 3 and auto.weight_grad_splits_on("cuda") == 3
+    assert auto.weight_grad_splits_on(torch.device("cpu")) == 1 and auto.weight_grad_splits_on(None) == 1
+    assert YOEOConfig(weight_grad_splits=2).weight_grad_splits_on("cpu") == 2
+    learner = YOEOLearner(11, 3, auto)
+    learner.make_optimizers()
+    assert {layer.weight_grad_splits for layer in learner.modules() if hasattr(layer, "weight_grad_splits")} == {1}
+    # make_optimizers resolves for the parameters' device: what the config gives there reaches every layer
+    seen = []
+    monkeypatch.setattr(YOEOConfig, "weight_grad_splits_on", lambda self, device: seen.append(device) or 5)
+    learner.make_optimizers()
+    assert seen == [torch.device("cpu")]
+    assert {layer.weight_grad_splits for layer in learner.modules() if hasattr(layer, "weight_grad_splits")} == {5}

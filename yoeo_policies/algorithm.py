@@ -81,6 +81,23 @@ def _compile_with_backward(fn: Callable[..., Any], options: dict[str, object]) -
     return call
 
 
+_COMPILED_OPTIMIZER_STEPS = 0
+
+
+def allow_compiled_optimizer_steps(count: int) -> None:
+    """Raise dynamo's ``recompile_limit`` for ``count`` more compiled optimiser steps in this process.
+
+    Every optimiser's compiled ``step`` is one more compilation of ``Optimizer.step``'s code, guarded on that
+    optimiser object, and dynamo runs a code object eagerly once it has ``recompile_limit`` (8) of them: without
+    this, the third learner of a process (a suite, a profile) stepped one of its optimisers eagerly, and its
+    stage-2 step took 0.42 ms instead of 0.31 on an H100.
+    """
+    global _COMPILED_OPTIMIZER_STEPS
+    _COMPILED_OPTIMIZER_STEPS += count
+    config = torch._dynamo.config
+    config.recompile_limit = max(config.recompile_limit, _COMPILED_OPTIMIZER_STEPS + 8)
+
+
 class YOEOLearner(nn.Module):
     """The networks, optimisers and the two update steps of YOEO."""
 
@@ -92,7 +109,7 @@ class YOEOLearner(nn.Module):
         self.value_target = copy.deepcopy(self.value).requires_grad_(False)
         self.q = ActionValueEnsemble(obs_dim, act_dim, qc.ensemble_size, qc.hidden)
         self.actor = DeterministicActor(obs_dim, act_dim, ac.hidden)
-        set_weight_grad_splits(self, config.weight_grad_splits, config.weight_grad_split_max_fan_in)
+        set_weight_grad_splits(self, config.weight_grad_splits_on(None), config.weight_grad_split_max_fan_in)
         self._optimizers: dict[str, torch.optim.Optimizer] = {}
         self._optimizer_steps: dict[str, Callable[[], object]] = {}
         self._compiled_updates = False
@@ -153,8 +170,11 @@ class YOEOLearner(nn.Module):
 
     # ------------------------------------------------------------------ optimisers
     def make_optimizers(self, capturable: bool = False) -> None:
-        """(Re)create the three optimisers on the module's current device."""
+        """(Re)create the three optimisers on the module's current device, and set the layers' weight-gradient
+        splits for that device (``YOEOConfig.weight_grad_splits_on``): call it before :meth:`compile_losses`."""
         vc, qc, ac = self.config.value, self.config.action_value, self.config.actor
+        set_weight_grad_splits(self, self.config.weight_grad_splits_on(next(self.parameters()).device),
+                               self.config.weight_grad_split_max_fan_in)
         self._capturable = capturable
         if self._compiled_updates:  # the multi-tensor step, which torch.compile fuses
             fused: dict[str, bool] = {"capturable": capturable, "foreach": True}
@@ -169,6 +189,8 @@ class YOEOLearner(nn.Module):
             **fused,
         )
         self._optimizers["actor"] = torch.optim.Adam(self.actor.parameters(), lr=ac.lr, eps=ac.adam_eps, **fused)
+        if self._compiled_updates:
+            allow_compiled_optimizer_steps(len(self._optimizers))
         self._optimizer_steps = {
             name: torch.compile(optimizer.step) if self._compiled_updates else optimizer.step
             for name, optimizer in self._optimizers.items()

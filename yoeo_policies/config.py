@@ -13,6 +13,13 @@ CPU_COMPILE_MIN_STEPS = 20_000
 :meth:`YOEOConfig.compiles_losses_on`)."""
 
 
+CUDA_WEIGHT_GRAD_SPLITS = 3
+"""``weight_grad_splits="auto"`` on CUDA (:meth:`YOEOConfig.weight_grad_splits_on`). On an H100, with the shipped gemm
+table and compiled stage-2 gathers, 3 made a captured step 0.277-0.281 ms in stage 1 (against 0.290-0.294 unsplit)
+and 0.299-0.302 ms in stage 2 (against 0.310-0.313), three processes; 2 and 4 were slower in stage 2 (0.308-0.309,
+0.303). ``docs/benchmarks/2026-12-22-s22/``."""
+
+
 def cxx_compiler_available() -> bool:
     """Whether a C++ compiler for Inductor's CPU backend is on the ``PATH`` (``$CXX``, ``g++``, ``clang++``, ``c++``)."""
     return any(shutil.which(name) for name in (os.environ.get("CXX", ""), "g++", "clang++", "c++") if name)
@@ -96,7 +103,8 @@ class YOEOConfig:
     # kernel tuned, "off" BLAS only
     compile_autotune: Literal["off", "table", "gemm", "full"] = "table"
     tf32: bool = True  # CUDA float32 matmuls on TF32 tensor cores, as TensorFlow (the authors') does by default
-    weight_grad_splits: int = 1  # row blocks of the ensembles' weight-gradient matmuls (GPU occupancy; same maths)
+    # row blocks of the ensembles' weight-gradient matmuls (GPU occupancy; same maths); "auto": 3 on CUDA, 1 elsewhere
+    weight_grad_splits: int | Literal["auto"] = "auto"
     weight_grad_split_max_fan_in: int | None = None  # split only layers with at most this many inputs (None: all)
     log_interval: int = 1000  # steps between logged metrics
     snapshot_interval: int = 0  # stage-2 steps between float16 policy snapshots (OUT/snapshots/; 0: none)
@@ -137,8 +145,10 @@ class YOEOConfig:
             (self.value.steps >= 0 and self.action_value.steps >= 0, "steps must be >= 0"),
             (self.log_interval >= 1, "log_interval must be >= 1"),
             (is_count(self.snapshot_interval), "snapshot_interval must be an integer >= 0 (0: no snapshots)"),
-            (isinstance(self.weight_grad_splits, int) and not isinstance(self.weight_grad_splits, bool)
-             and self.weight_grad_splits >= 1, "weight_grad_splits must be an integer >= 1"),
+            (self.weight_grad_splits == "auto" or (isinstance(self.weight_grad_splits, int)
+                                                   and not isinstance(self.weight_grad_splits, bool)
+                                                   and self.weight_grad_splits >= 1),
+             "weight_grad_splits must be 'auto' or an integer >= 1"),
             (self.weight_grad_split_max_fan_in is None or (is_count(self.weight_grad_split_max_fan_in)
                                                            and self.weight_grad_split_max_fan_in >= 1),
              "weight_grad_split_max_fan_in must be an integer >= 1 or null (every layer)"),
@@ -163,6 +173,14 @@ class YOEOConfig:
             long_run = max(self.value.steps, self.action_value.steps) >= CPU_COMPILE_MIN_STEPS
             return kind == "cpu" and long_run and cxx_compiler_available()
         return bool(self.compile_losses)
+
+    def weight_grad_splits_on(self, device: Any) -> int:
+        """Resolve ``weight_grad_splits`` for a device (``None``: not placed yet). ``"auto"`` gives
+        :data:`CUDA_WEIGHT_GRAD_SPLITS` on CUDA and 1 (no split) elsewhere: on the CPU one matmul over all rows is
+        already the fastest."""
+        if self.weight_grad_splits != "auto":
+            return int(self.weight_grad_splits)
+        return CUDA_WEIGHT_GRAD_SPLITS if getattr(device, "type", str(device)) == "cuda" else 1
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (tuples become lists)."""

@@ -44,8 +44,8 @@ class ActionValueStep:
 
     ``compile_gathers`` compiles the batch's row gather and the levels lookup (:func:`gather_stage2_batch`) with
     ``torch.compile``, so that Inductor fuses them, with ``next_action_valid``'s comparison, instead of three eager
-    kernels; the gathered values are the same. Off by default until a GPU profile shows it pays
-    (``bench/profile_training_step.py --stage2-gathers eager compiled``).
+    kernels; the gathered values are the same. The trainer compiles them with the losses on CUDA (an H100 step
+    0.310-0.313 ms against 0.318-0.321 eager, ``bench/profile_training_step.py --stage2-gathers eager compiled``).
     """
 
     def __init__(

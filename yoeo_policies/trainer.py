@@ -622,6 +622,9 @@ class YOEORun(StagedRun):
         low, high = action_bounds(dataset, action_space)
         out_path = self.out_path
         compiled_losses = config.compiles_losses_on(self.device)
+        # stage 2's batch gathers compiled with the losses, on CUDA: 0.310-0.313 ms per captured H100 step against
+        # 0.318-0.321 eager (docs/benchmarks/2026-12-22-s22/)
+        self.compiled_gathers = compiled_losses and self.device.type == "cuda"
         self.identity = {}
         tensors = None
         if out_path is not None:
@@ -633,7 +636,8 @@ class YOEORun(StagedRun):
             atomic_write_json(out_path / "train_config.json", {
                 "yoeo": config.to_dict(), "dataset_id": dataset.dataset_id, "env_id": self.env_id,
                 "device": str(self.device), "dataset_sha256": self.identity["dataset_sha256"],
-                "compiled_losses": compiled_losses,
+                "compiled_losses": compiled_losses, "compiled_gathers": self.compiled_gathers,
+                "weight_grad_splits": config.weight_grad_splits_on(self.device),
                 "gemm_table": gemm_table.describe_table(
                     gemm_table.table_for_compile(self.device, config.compile_autotune) if compiled_losses else None),
             })
@@ -657,7 +661,7 @@ class YOEORun(StagedRun):
     def _step_fn(self, stage: str) -> StepFn:
         # stage 2's step evaluates the frozen Y over the dataset once, here (at the stage's start or on resume)
         with cuda_matmul_tf32(self.config.tf32):
-            return training_step(self.learner, self.sampler, self.config.batch_size, stage)
+            return training_step(self.learner, self.sampler, self.config.batch_size, stage, self.compiled_gathers)
 
     @functools.cached_property
     def dataset_record(self) -> Any:

@@ -345,7 +345,8 @@ def nonparametric_dataset_lines(dataset_id: str | None, record: Mapping[str, Any
 
 #: config fields that say how a run was executed (capture, logging, precision of matmuls), not what was trained
 _EXECUTION_FIELDS = frozenset({"capture", "compile_losses", "diagnostics_states", "log_interval", "seed",
-                               "snapshot_interval", "tf32", "weight_grad_splits"})
+                               "snapshot_interval", "tf32", "weight_grad_splits",
+                               "weight_grad_split_max_fan_in"})
 
 
 def differences_from_defaults(checkpoint_config: Mapping[str, Any]) -> list[tuple[str, Any]] | None:
