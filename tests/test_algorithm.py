@@ -311,18 +311,21 @@ def test_diagnostics_compare_with_monte_carlo_returns_that_no_truncation_cut():
     assert select_states(10, 3, eligible=np.arange(10) < 5).max() < 5
 
 
-def test_compiled_updates_of_many_learners_stay_under_dynamos_recompile_limit(monkeypatch) -> None:
+def test_compiled_updates_of_many_learners_stay_under_dynamos_recompile_limit() -> None:
     """Each learner's compiled optimiser steps are three more compilations of ``Optimizer.step``: a process with
     ten learners (a suite) needs room for 30 of them, where dynamo's default limit is 8."""
     import torch._dynamo.config as dynamo_config
 
-    monkeypatch.setattr(dynamo_config, "recompile_limit", 8)
-    learners = [YOEOLearner(3, 2, YOEOConfig()) for _ in range(10)]
-    for learner in learners:
-        learner.make_optimizers()
-        learner.compile_updates()  # recreates the three optimisers as compiled multi-tensor ones
-    assert dynamo_config.recompile_limit > 3 * len(learners)
-    plain = YOEOLearner(3, 2, YOEOConfig())
-    before = dynamo_config.recompile_limit
-    plain.make_optimizers()  # eager optimiser steps need no room
-    assert dynamo_config.recompile_limit == before
+    # (config.patch, not pytest's monkeypatch: that restores a module attribute by deleting it, which hides
+    # a torch config entry for the rest of the session)
+    with dynamo_config.patch(recompile_limit=8):
+        learners = [YOEOLearner(3, 2, YOEOConfig()) for _ in range(10)]
+        for learner in learners:
+            learner.make_optimizers()
+            learner.compile_updates()  # recreates the three optimisers as compiled multi-tensor ones
+        assert dynamo_config.recompile_limit > 3 * len(learners)
+        plain = YOEOLearner(3, 2, YOEOConfig())
+        before = dynamo_config.recompile_limit
+        plain.make_optimizers()  # eager optimiser steps need no room
+        assert dynamo_config.recompile_limit == before
+    assert dynamo_config.recompile_limit >= 8

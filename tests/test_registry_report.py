@@ -38,12 +38,13 @@ def test_rows_hold_the_published_seed_scores_steps_and_the_data_score(tmp_path: 
     assert hopper.nonparametric.values == tuple(pytest.approx(seed["nonparametric"]) for seed in yoeo)
     assert hopper.bc.values == tuple(pytest.approx(seed["bc"]) for seed in bc)
     assert hopper.bc.n == 3  # seed 0 merged from the revision before (yoeo suite-publish --merge-seeds-from)
+    assert hopper.actor.n == hopper.nonparametric.n == 3  # seed 1 merged from @r3
     assert walker.bc.n == 0 and walker.actor.n == 1  # no BC revision was copied for walker2d-random
-    assert hopper.steps == {"yoeo": [[200000, 809000]], "bc": [117400]}
+    assert hopper.steps == {"yoeo": [[200000, 786800]], "bc": [117400]}  # the published seed's checkpoint
     assert hopper.data_score == pytest.approx(20.0, abs=0.1) and "manifest" in hopper.data_score_source
     assert hopper.paper is not None and hopper.paper.yoeo_actor == pytest.approx(71.9)
     assert "3 revisions" in report.notes[0] and str(root) in report.notes[0]
-    assert "| `yoeo-gen/hopper/medium-v0` | hopper-medium | 200k+809k / 117.4k |" in report.markdown()
+    assert "| `yoeo-gen/hopper/medium-v0` | hopper-medium | 200k+786.8k / 117.4k |" in report.markdown()
 
 
 def test_revisions_without_per_seed_scores_are_left_out_and_named(tmp_path: Path) -> None:
@@ -70,7 +71,7 @@ def test_cli_writes_the_table_chart_and_json(tmp_path: Path, capsys: pytest.Capt
                  "--out-png", str(out / "t.png"), "--out-json", str(out / "t.json")]) == 0
     assert "hopper-medium" in capsys.readouterr().out
     assert (out / "t.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert json.loads((out / "t.json").read_text())["rows"][0]["actor"]["n"] == 1
+    assert json.loads((out / "t.json").read_text())["rows"][0]["actor"]["n"] == 3
     assert "hopper-medium" in (out / "t.md").read_text()
     assert main(["registry", "report", "--registry", str(tmp_path / "empty")]) == 2
 
@@ -97,11 +98,11 @@ def test_only_bars_with_a_spread_over_seeds_get_error_bars(tmp_path: Path, monke
 
     figures = []
     monkeypatch.setattr(suite_report, "write_figure_png", lambda fig, path: figures.append(fig) or Path(path))
-    root = copy_policies(tmp_path / "reg", "hopper-medium-gen", "hopper-medium-gen-bc", "walker2d-random-gen")
+    root = copy_policies(tmp_path / "reg", "kitchen-partial-gen", "kitchen-partial-gen-bc", "walker2d-random-gen")
     build_registry_report(root).plot(tmp_path / "t.png")
     (ax,) = figures[0].axes
     bars = [c for c in ax.containers if isinstance(c, ErrorbarContainer)]
-    assert len(bars) == 1  # hopper-medium's BC (3 seeds); the one-seed bars have no zero-length caps
+    assert len(bars) == 1  # kitchen-partial's BC (3 seeds); the one-seed bars have no zero-length caps
     (segments,) = bars[0].lines[2]
     (low, high), = [(seg[0][1], seg[1][1]) for seg in segments.get_segments()]
     bc = build_registry_report(root).rows[0].bc
