@@ -13,6 +13,7 @@ from evaluation.reference import D4RL_REFERENCES, ReferenceScore, dataset_refere
 from evaluation.results import EvaluationResult, format_table
 from evaluation.tasks import get_task, task_class
 from evaluation.tasks.base import Task, WarpSizes
+from yoeo_policies.config import is_count
 
 BACKENDS = ("auto", "warp", "gymnasium")
 
@@ -205,9 +206,9 @@ def evaluate_many(
     Returns:
         One :class:`EvaluationResult` per policy, in order.
     """
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+    if not is_count(episodes, 1):
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+    if not is_count(seed):
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if max_episode_steps is not None and max_episode_steps < 1:
         raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps!r}")

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from evaluation.tasks.base import ResetSample, Sim, Task, TaskState, WarpSizes
+from yoeo_policies.config import is_count
 
 _T = TypeVar("_T")
 
@@ -140,7 +141,7 @@ class WarpBatchEnv:
         if nworld < 1:
             raise ValueError(f"nworld must be >= 1, got {nworld}")
         noslip_block_dim = NOSLIP_BLOCK_DIM if noslip_block_dim is None else noslip_block_dim
-        if isinstance(noslip_block_dim, bool) or not isinstance(noslip_block_dim, int) or noslip_block_dim < 1:
+        if not is_count(noslip_block_dim, 1):
             raise ValueError(f"noslip_block_dim must be an integer >= 1, got {noslip_block_dim!r}")
         if dict_observations and not task.has_dict_observation:
             raise ValueError(f"{task.label} has {type(task.env_observation_space).__name__} observations, "

@@ -200,9 +200,9 @@ class YOEOConfig:
         return config
 
 
-def is_count(value: Any) -> bool:
-    """Whether ``value`` is an integer >= 0 (not a bool)."""
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+def is_count(value: Any, minimum: int = 0) -> bool:
+    """Whether ``value`` is an integer >= ``minimum`` (not a bool)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= minimum
 
 
 def flatten_config(data: Any, prefix: str = "") -> dict[str, Any]:

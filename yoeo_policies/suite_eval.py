@@ -31,6 +31,7 @@ import numpy as np
 from ._io import atomic_write_json
 from .checkpoint import STORAGE_DTYPES, CheckpointError, read_config, slim_checkpoint
 from .checkpoint import storage_dtype as checkpoint_storage_dtype  # (storage_dtype names the arguments here)
+from .config import is_count
 from .data.episodes import EpisodeDataset
 from .suite import PLAN_FILE, STATUS_FILE, finished_run_state
 from .trainer import SNAPSHOT_DIR
@@ -508,7 +509,7 @@ def evaluate_suite(
 
     from evaluation.api import evaluate_many, policy_task_kwargs, resolve_backend
 
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+    if not is_count(episodes, 1):
         raise SuiteEvalError(f"episodes must be an integer >= 1, got {episodes!r}")
     out = Path(out_dir)
     chosen, notes = select_runs(read_suite(out, storage_dtype), runs)

@@ -8,6 +8,8 @@ from typing import Callable, Sequence
 import torch
 from torch import nn
 
+from ..config import is_count
+
 ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "relu": torch.relu,
     "swish": nn.functional.silu,
@@ -128,9 +130,9 @@ def set_weight_grad_splits(module: nn.Module, max_splits: int, max_fan_in: int |
     ``max_fan_in``: only layers with at most that many inputs are split (the others get 1), e.g. the first layers,
     whose few-column weight gradients make few thread blocks over all the batch's rows; ``None``: every layer.
     """
-    if isinstance(max_splits, bool) or not isinstance(max_splits, int) or max_splits < 1:
+    if not is_count(max_splits, 1):
         raise ValueError(f"weight_grad_splits must be an integer >= 1, got {max_splits!r}")
-    if max_fan_in is not None and (isinstance(max_fan_in, bool) or not isinstance(max_fan_in, int) or max_fan_in < 1):
+    if max_fan_in is not None and not is_count(max_fan_in, 1):
         raise ValueError(f"weight_grad_split_max_fan_in must be an integer >= 1 or None, got {max_fan_in!r}")
     for layer in module.modules():
         if isinstance(layer, EnsembleLinear):

@@ -53,6 +53,7 @@ from ..checkpoint import (
     slim_checkpoint,
 )
 from ..checkpoint import storage_dtype as checkpoint_storage_dtype  # (publish's own argument has the plain name)
+from ..config import is_count
 from .errors import (
     PolicyNotFoundError,
     ReadOnlyRegistryError,
@@ -696,7 +697,7 @@ class Registry:
             PolicyNotFoundError: a named policy is not here.
             RegistryError: the registry is read-only (not with ``dry_run``).
         """
-        if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
+        if not is_count(keep, 1):
             raise ValueError(f"keep must be an integer >= 1 (the latest revision always stays), got {keep!r}")
         if not dry_run:
             self._writable("prune revisions")
