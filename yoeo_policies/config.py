@@ -145,12 +145,9 @@ class YOEOConfig:
             (self.value.steps >= 0 and self.action_value.steps >= 0, "steps must be >= 0"),
             (self.log_interval >= 1, "log_interval must be >= 1"),
             (is_count(self.snapshot_interval), "snapshot_interval must be an integer >= 0 (0: no snapshots)"),
-            (self.weight_grad_splits == "auto" or (isinstance(self.weight_grad_splits, int)
-                                                   and not isinstance(self.weight_grad_splits, bool)
-                                                   and self.weight_grad_splits >= 1),
+            (self.weight_grad_splits == "auto" or is_count(self.weight_grad_splits, 1),
              "weight_grad_splits must be 'auto' or an integer >= 1"),
-            (self.weight_grad_split_max_fan_in is None or (is_count(self.weight_grad_split_max_fan_in)
-                                                           and self.weight_grad_split_max_fan_in >= 1),
+            (self.weight_grad_split_max_fan_in is None or is_count(self.weight_grad_split_max_fan_in, 1),
              "weight_grad_split_max_fan_in must be an integer >= 1 or null (every layer)"),
         ]
         for ok, message in checks:
