@@ -95,7 +95,7 @@ def main() -> None:
                         help="torch's preferred BLAS library for the matmuls (torch.backends.cuda.preferred_blas_library)")
     parser.add_argument("--weight-grad-splits", type=lambda v: v if v == "auto" else int(v), nargs="+",
                         default=["auto"], help="YOEOConfig.weight_grad_splits values to profile (row blocks of the "
-                                                "weight gradients; default auto, what training uses: 3 on CUDA)")
+                                                "weight gradients; default auto, what training uses: 3 on CUDA with compiled losses)")
     parser.add_argument("--split-max-fan-in", type=int, nargs="+", default=[0],
                         help="YOEOConfig.weight_grad_split_max_fan_in values (0: every layer): with splits > 1, only "
                              "layers with at most this many inputs split their weight gradients")

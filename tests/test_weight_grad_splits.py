@@ -97,6 +97,7 @@ def test_auto_splits_resolve_per_device_when_the_optimisers_are_made(monkeypatch
     auto = YOEOConfig()
     assert auto.weight_grad_splits == "auto" and CUDA_WEIGHT_GRAD_SPLITS == 3
     assert auto.weight_grad_splits_on(torch.device("cuda", 0)) == 3 and auto.weight_grad_splits_on("cuda") == 3
+    assert YOEOConfig(compile_losses=False).weight_grad_splits_on("cuda") == 1  # eager CUDA steps: not measured
     assert auto.weight_grad_splits_on(torch.device("cpu")) == 1 and auto.weight_grad_splits_on(None) == 1
     assert YOEOConfig(weight_grad_splits=2).weight_grad_splits_on("cpu") == 2
     learner = YOEOLearner(11, 3, auto)

@@ -103,7 +103,8 @@ class YOEOConfig:
     # kernel tuned, "off" BLAS only
     compile_autotune: Literal["off", "table", "gemm", "full"] = "table"
     tf32: bool = True  # CUDA float32 matmuls on TF32 tensor cores, as TensorFlow (the authors') does by default
-    # row blocks of the ensembles' weight-gradient matmuls (GPU occupancy; same maths); "auto": 3 on CUDA, 1 elsewhere
+    # row blocks of the ensembles' weight-gradient matmuls (GPU occupancy; same maths); "auto": 3 on CUDA with compiled
+    # losses (the measured case), else 1
     weight_grad_splits: int | Literal["auto"] = "auto"
     weight_grad_split_max_fan_in: int | None = None  # split only layers with at most this many inputs (None: all)
     log_interval: int = 1000  # steps between logged metrics
@@ -173,11 +174,13 @@ class YOEOConfig:
 
     def weight_grad_splits_on(self, device: Any) -> int:
         """Resolve ``weight_grad_splits`` for a device (``None``: not placed yet). ``"auto"`` gives
-        :data:`CUDA_WEIGHT_GRAD_SPLITS` on CUDA and 1 (no split) elsewhere: on the CPU one matmul over all rows is
-        already the fastest."""
+        :data:`CUDA_WEIGHT_GRAD_SPLITS` on CUDA where the losses are compiled (:meth:`compiles_losses_on`), the
+        configuration it was measured in, and 1 (no split) otherwise: on the CPU one matmul over all rows is
+        already the fastest, and eager CUDA steps were not timed with splits."""
         if self.weight_grad_splits != "auto":
             return int(self.weight_grad_splits)
-        return CUDA_WEIGHT_GRAD_SPLITS if getattr(device, "type", str(device)) == "cuda" else 1
+        on_cuda = getattr(device, "type", str(device)) == "cuda"
+        return CUDA_WEIGHT_GRAD_SPLITS if on_cuda and self.compiles_losses_on(device) else 1
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (tuples become lists)."""
