@@ -220,7 +220,7 @@ class SuiteCurves:
         datasets = list(dict.fromkeys(c.dataset for c in self.curves))
         columns = min(3, len(datasets))
         rows = math.ceil(len(datasets) / columns)
-        fig, axes = plt.subplots(rows, columns, figsize=(4.6 * columns, 3.4 * rows), squeeze=False)
+        fig, axes = plt.subplots(rows, columns, figsize=(4.6 * columns, 4.4 * rows), squeeze=False)
         summaries = self.seed_summaries
         for ax, dataset in zip(axes.flat, datasets):
             seeds = sorted({c.seed for c in self.curves if c.dataset == dataset})
@@ -248,7 +248,8 @@ class SuiteCurves:
             ax.set_xlabel("steps of the last stage (YOEO: stage 2)", fontsize=8)
             ax.set_ylabel("D4RL-normalised score", fontsize=8)
             ax.tick_params(labelsize=7)
-            ax.legend(fontsize=6)
+            # below the panel: with three seeds a legend inside covers the curves
+            ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)
         for ax in list(axes.flat)[len(datasets):]:
             ax.axis("off")
         fig.tight_layout()
