@@ -172,15 +172,19 @@ class YOEOConfig:
             return kind == "cpu" and long_run and cxx_compiler_available()
         return bool(self.compile_losses)
 
+    def compiles_on_cuda(self, device: Any) -> bool:
+        """Whether ``device`` is CUDA and the losses are compiled there (:meth:`compiles_losses_on`): the step that
+        the stage-2 gather compilation and :data:`CUDA_WEIGHT_GRAD_SPLITS` were measured in, and so where the
+        trainer compiles the gathers and ``weight_grad_splits="auto"`` splits."""
+        return getattr(device, "type", str(device)) == "cuda" and self.compiles_losses_on(device)
+
     def weight_grad_splits_on(self, device: Any) -> int:
         """Resolve ``weight_grad_splits`` for a device (``None``: not placed yet). ``"auto"`` gives
-        :data:`CUDA_WEIGHT_GRAD_SPLITS` on CUDA where the losses are compiled (:meth:`compiles_losses_on`), the
-        configuration it was measured in, and 1 (no split) otherwise: on the CPU one matmul over all rows is
-        already the fastest, and eager CUDA steps were not timed with splits."""
+        :data:`CUDA_WEIGHT_GRAD_SPLITS` where :meth:`compiles_on_cuda`, and 1 (no split) otherwise: on the CPU one
+        matmul over all rows is already the fastest, and eager CUDA steps were not timed with splits."""
         if self.weight_grad_splits != "auto":
             return int(self.weight_grad_splits)
-        on_cuda = getattr(device, "type", str(device)) == "cuda"
-        return CUDA_WEIGHT_GRAD_SPLITS if on_cuda and self.compiles_losses_on(device) else 1
+        return CUDA_WEIGHT_GRAD_SPLITS if self.compiles_on_cuda(device) else 1
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (tuples become lists)."""

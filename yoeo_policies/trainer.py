@@ -624,7 +624,7 @@ class YOEORun(StagedRun):
         compiled_losses = config.compiles_losses_on(self.device)
         # stage 2's batch gathers compiled with the losses, on CUDA: 0.310-0.313 ms per captured H100 step against
         # 0.318-0.321 eager (docs/benchmarks/2026-12-22-s22/)
-        self.compiled_gathers = compiled_losses and self.device.type == "cuda"
+        self.compiled_gathers = config.compiles_on_cuda(self.device)
         self.identity = {}
         tensors = None
         if out_path is not None:
