@@ -9,6 +9,12 @@ means launch gaps dominate and fewer, larger kernels are the way down.
     python bench/profile_training_step.py --device cuda --tf32 off on --json prof.json
     python bench/profile_training_step.py --tf32 on --autotune table --weight-grad-splits 1 3 --stage2-gathers eager compiled
     python bench/profile_training_step.py --tf32 on --autotune table --matmul-shapes   # which matmuls run as ATen
+    python bench/profile_training_step.py --tf32 on --autotune table \
+        --inductor-options default test_configs.force_filter_reduction_configs=True triton.persistent_reductions=False
+
+Inductor picks the launch configuration of each small reduction by timing its candidates when it first runs, so
+the same step can differ between processes (the "reductions" column: Triton reduction kernels' time per step);
+``bench/profile_processes.py`` runs this script in several fresh processes and compares them.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from bench_training import random_dataset, timed
-from yoeo_policies.algorithm import YOEOLearner
+from yoeo_policies.algorithm import YOEOLearner, check_inductor_options
 from yoeo_policies.capture import CapturedStep
 from yoeo_policies.config import YOEOConfig
 from yoeo_policies.data.nstep import NStepSampler
@@ -42,6 +48,43 @@ def preferred_blas(name: str) -> Iterator[None]:
         yield
     finally:
         torch.backends.cuda.preferred_blas_library(previous)
+
+
+def parse_inductor_options(text: str) -> dict[str, object]:
+    """``"default"`` -> ``{}``; ``"a.b=True,c=3"`` -> ``{"a.b": True, "c": 3}`` (values as Python literals, else
+    strings), checked against Inductor's config names and types."""
+    import ast
+
+    if text == "default":
+        return {}
+    options: dict[str, object] = {}
+    for item in text.split(","):
+        name, sep, raw = item.partition("=")
+        if not sep or not name.strip():
+            raise argparse.ArgumentTypeError(f"inductor options are NAME=VALUE[,NAME=VALUE] or 'default', got {item!r}")
+        try:
+            value: object = ast.literal_eval(raw.strip())
+        except (ValueError, SyntaxError):
+            value = raw.strip()
+        options[name.strip()] = value
+    try:
+        return check_inductor_options(options)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def options_label(options: dict[str, object]) -> str:
+    """The row label of a set of Inductor options."""
+    return ",".join(f"{name}={value}" for name, value in options.items()) or "default"
+
+
+REDUCTION_KERNEL_PREFIXES = ("triton_per_", "triton_red_")
+
+
+def reduction_us(by_name: list[tuple[str, float, int]]) -> float:
+    """Device us per step of the Triton reduction kernels (persistent ``triton_per_*`` and looped
+    ``triton_red_*``) among ``kernel_table``'s kernels."""
+    return sum(us for name, us, _ in by_name if name.startswith(REDUCTION_KERNEL_PREFIXES))
 
 
 def kernel_table(step, steps: int) -> tuple[int, float, list[tuple[str, float, int]]]:
@@ -102,6 +145,10 @@ def main() -> None:
     parser.add_argument("--stage2-gathers", nargs="+", default=["compiled"], choices=["eager", "compiled"],
                         help="stage 2's batch and Y-levels gathers eager or compiled (ActionValueStep's "
                              "compile_gathers; the trainer compiles them with the losses on CUDA)")
+    parser.add_argument("--inductor-options", type=parse_inductor_options, nargs="+", default=[{}],
+                        metavar="NAME=VALUE[,NAME=VALUE]",
+                        help="sets of further Inductor config values for the compiled losses, one row each "
+                             "(YOEOLearner.compile_losses' inductor_options; 'default': none)")
     parser.add_argument("--steps", type=int, default=20, help="profiled steps per row")
     parser.add_argument("--timed-steps", type=int, default=1000, help="steps timed for each row's wall time")
     parser.add_argument("--matmul-shapes", action="store_true",
@@ -114,15 +161,15 @@ def main() -> None:
     torch.manual_seed(0)
     sampler = NStepSampler(random_dataset(args.obs_dim, args.act_dim, 200_000), device=device)
     rows = []
-    variants = [(p, a, b, k, f) for a in args.autotune for p in args.tf32 for b in args.blas for k in args.weight_grad_splits
-                for f in (args.split_max_fan_in if k != 1 else [0])]
-    for precision, autotune, blas, splits, fan_in in variants:
+    variants = [(p, a, b, k, f, o) for a in args.autotune for p in args.tf32 for b in args.blas for k in args.weight_grad_splits
+                for f in (args.split_max_fan_in if k != 1 else [0]) for o in args.inductor_options]
+    for precision, autotune, blas, splits, fan_in, inductor_options in variants:
         with cuda_matmul_tf32(precision == "on"), preferred_blas(blas):
             config = YOEOConfig(weight_grad_splits=splits, weight_grad_split_max_fan_in=fan_in or None)
             learner = YOEOLearner(args.obs_dim, args.act_dim, config).to(device)
             learner.make_optimizers(capturable=True)
             if not args.no_compile:
-                learner.compile_losses(autotune=autotune)
+                learner.compile_losses(autotune=autotune, inductor_options=inductor_options)
             stages = [("stage1", "stage 1", None)] + [("stage2", "stage 2", g) for g in args.stage2_gathers]
             for stage_name, stage, gathers in stages:
                 began = time.perf_counter()
@@ -136,23 +183,26 @@ def main() -> None:
                 kernels, kernel_us, by_name = kernel_table(step, args.steps)
                 shapes = matmul_shapes(step_fn) if args.matmul_shapes else []
                 rows.append({"tf32": precision, "autotune": autotune, "blas": blas, "splits": splits if not fan_in else f"{splits} (fan-in <= {fan_in})", "stage": stage, "gathers": gathers or "-", "wall_ms": wall_ms, "kernels": kernels,
-                             "kernel_us": kernel_us, "compile_s": compile_s, "gemm_table": learner.gemm_table,
+                             "kernel_us": kernel_us, "reduction_us": reduction_us(by_name),
+                             "inductor_options": options_label(inductor_options), "compile_s": compile_s, "gemm_table": learner.gemm_table,
                              "kernels_by_name": by_name, "aten_matmuls": shapes})
-                print(f"{stage} (gathers {gathers or '-'}), TF32 {precision}, autotune {autotune}: {wall_ms:.3f} ms/step, {kernels} kernels, "
+                print(f"{stage} (gathers {gathers or '-'}), TF32 {precision}, autotune {autotune}, Inductor "
+                      f"{options_label(inductor_options)}: {wall_ms:.3f} ms/step, {kernels} kernels, "
                       f"compiled and captured in {compile_s:.0f} s, gemm table {learner.gemm_table}", flush=True)
                 if args.json:  # after every row, so that a run cut short keeps what it measured
                     with open(args.json, "w") as handle:
                         json.dump({"device": torch.cuda.get_device_name(device), "rows": rows}, handle, indent=2)
     print(f"\nYOEO step profile, {torch.cuda.get_device_name(device)}, torch {torch.__version__}, "
           f"compiled losses: {not args.no_compile}, CUDA graph\n")
-    print("| stage | gathers | TF32 | autotuned | BLAS | weight-grad splits | wall ms/step | kernels/step | kernel time us/step | "
-          "gaps us/step |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| stage | gathers | TF32 | autotuned | BLAS | weight-grad splits | Inductor options | wall ms/step | kernels/step | "
+          "kernel time us/step | reductions us/step | gaps us/step |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['stage']} | {r['gathers']} | {r['tf32']} | {r['autotune']} | {r['blas']} | {r['splits']} | {r['wall_ms']:.3f} | {r['kernels']} | {r['kernel_us']:.0f} | "
-              f"{r['wall_ms'] * 1e3 - r['kernel_us']:.0f} |")
+        print(f"| {r['stage']} | {r['gathers']} | {r['tf32']} | {r['autotune']} | {r['blas']} | {r['splits']} | "
+              f"{r['inductor_options']} | {r['wall_ms']:.3f} | {r['kernels']} | {r['kernel_us']:.0f} | "
+              f"{r['reduction_us']:.1f} | {r['wall_ms'] * 1e3 - r['kernel_us']:.0f} |")
     for r in rows:
-        print(f"\n{r['stage']} (gathers {r['gathers']}), TF32 {r['tf32']}, autotuned {r['autotune']}, BLAS {r['blas']}, splits {r['splits']}: costliest kernels (us per step, launches per step)")
+        print(f"\n{r['stage']} (gathers {r['gathers']}), TF32 {r['tf32']}, autotuned {r['autotune']}, BLAS {r['blas']}, splits {r['splits']}, Inductor {r['inductor_options']}: costliest kernels (us per step, launches per step)")
         for name, us, n in r["kernels_by_name"][:10]:
             print(f"  {us:7.1f}  x{n:<3} {name[:110]}")
         if r["aten_matmuls"]:

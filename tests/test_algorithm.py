@@ -168,6 +168,30 @@ def test_compile_losses_refuses_an_unknown_autotune_mode():
         learner.compile_losses(autotune="on")
 
 
+def test_compile_losses_refuses_unknown_or_clashing_inductor_options():
+    learner = YOEOLearner(2, 1, YOEOConfig())
+    with pytest.raises(ValueError, match="no config value 'triton.no_such_option'"):
+        learner.compile_losses(inductor_options={"triton.no_such_option": True})
+    with pytest.raises(ValueError, match="triton.persistent_reductions takes a bool"):
+        learner.compile_losses(inductor_options={"triton.persistent_reductions": 0})
+    with pytest.raises(ValueError, match="may not set fallback_random"):
+        learner.compile_losses(inductor_options={"fallback_random": False})
+    with pytest.raises(ValueError, match="may not set max_autotune_gemm"):
+        learner.compile_losses(autotune="gemm", inductor_options={"max_autotune_gemm": False})
+    assert learner.action_value_loss.__func__ is YOEOLearner.action_value_loss  # nothing was compiled
+
+
+def test_compile_losses_passes_inductor_options_to_its_compilations(monkeypatch):
+    """The options reach every ``torch.compile`` of the losses, beside the method's own."""
+    import yoeo_policies.algorithm as algorithm
+
+    seen = []
+    monkeypatch.setattr(algorithm, "_compile_with_backward", lambda fn, options: seen.append(dict(options)) or fn)
+    YOEOLearner(2, 1, YOEOConfig()).compile_losses(inductor_options={"triton.persistent_reductions": False})
+    assert len(seen) == 3
+    assert all(o == {"fallback_random": True, "triton.persistent_reductions": False} for o in seen)
+
+
 def test_compiled_losses_give_the_eager_updates():
     """``compile_losses`` (losses, optimiser steps and EMA) fuses kernels but must not change a single update."""
     from yoeo_policies.data import contextual_bandit_dataset

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import functools
+from collections.abc import Mapping
 from typing import Any, Callable
 
 import torch
@@ -60,6 +61,24 @@ def lookup_value_levels(table: torch.Tensor, indices: torch.Tensor) -> torch.Ten
     table row ``e``) -> ``(E, B, 3)``.
     """
     return torch.gather(table, 1, indices.unsqueeze(-1).expand(-1, -1, table.shape[-1]))
+
+
+def check_inductor_options(options: Mapping[str, object]) -> dict[str, object]:
+    """``options`` as a dict, once every name is one of Inductor's config values (dotted: ``triton.x``) and
+    every value has that config value's type; raises ``ValueError`` naming the first that is not."""
+    import torch._inductor.config as inductor_config
+
+    known = inductor_config.get_config_copy()
+    checked: dict[str, object] = {}
+    for name, value in options.items():
+        if name not in known:
+            raise ValueError(f"inductor_options: Inductor has no config value {name!r}")
+        default = known[name]
+        if default is not None and not isinstance(value, type(default)):
+            raise ValueError(f"inductor_options: {name} takes a {type(default).__name__} "
+                             f"(its default is {default!r}), got {value!r}")
+        checked[name] = value
+    return checked
 
 
 def _compile_with_backward(fn: Callable[..., Any], options: dict[str, object]) -> Callable[..., Any]:
@@ -121,7 +140,7 @@ class YOEOLearner(nn.Module):
         levels = torch.tensor([qc.target_quantile, qc.actor_quantile, qc.uniform_quantile])
         self.register_buffer("stage2_levels", levels, persistent=False)
 
-    def compile_losses(self, autotune: str = "off") -> None:
+    def compile_losses(self, autotune: str = "off", inductor_options: Mapping[str, object] | None = None) -> None:
         """Fuse the three loss computations (forward and backward) with ``torch.compile``.
 
         The losses and, through :meth:`compile_updates`, the optimiser steps and the EMA update are compiled;
@@ -135,10 +154,15 @@ class YOEOLearner(nn.Module):
         - ``"gemm"``: Inductor benchmarks Triton matmul templates with fused epilogues against the BLAS kernels.
         - ``"full"``: ``"gemm"`` and every pointwise and reduction kernel tuned (``max_autotune``; much longer).
         - ``"off"``: none of these.
+
+        ``inductor_options``: further Inductor config values for these compilations, by their dotted names
+        (``{"triton.persistent_reductions": False}``), e.g. to profile how the small reductions are launched.
+        A name Inductor does not have, or one that this method sets itself, is refused.
         """
         if autotune not in ("off", "table", "gemm", "full"):
             raise ValueError(f"autotune must be 'off', 'table', 'gemm' or 'full', got {autotune!r}")
         options: dict[str, object] = {"fallback_random": True}
+        extra = check_inductor_options(inductor_options or {})
         self.gemm_table = None
         if autotune == "table":
             path = gemm_table.table_for_compile(next(self.parameters()).device, autotune)
@@ -150,6 +174,11 @@ class YOEOLearner(nn.Module):
             options.update({"max_autotune_gemm": True})
         elif autotune == "full":
             options.update({"max_autotune": True, "max_autotune_gemm": True})
+        clashes = sorted(set(extra) & set(options))
+        if clashes:
+            raise ValueError(f"inductor_options may not set {', '.join(clashes)}: compile_losses(autotune="
+                             f"{autotune!r}) sets it")
+        options.update(extra)
         self._value_objective = _compile_with_backward(self._value_objective, options)  # type: ignore[method-assign]
         self.action_value_loss = _compile_with_backward(self.action_value_loss, options)  # type: ignore[method-assign]
         self.actor_loss = _compile_with_backward(self.actor_loss, options)  # type: ignore[method-assign]
