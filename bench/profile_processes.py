@@ -22,7 +22,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-ROW_KEY_FIELDS = ("stage", "gathers", "tf32", "autotune", "blas", "splits", "inductor_options")
+ROW_KEY_FIELDS = ("stage", "gathers", "tf32", "autotune", "blas", "splits", "inductor_options", "soft_bound")
 
 
 def row_key(row: dict[str, Any]) -> tuple[str, ...]:
@@ -52,14 +52,14 @@ def combine_processes(runs: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
 
 def table(combined: list[dict[str, Any]]) -> list[str]:
     """Markdown lines: one row per profiled configuration, every process's wall ms and the spread."""
-    lines = ["| stage | gathers | autotuned | weight-grad splits | Inductor options | processes | wall ms/step, each "
-             "process | median | max - min | reductions us/step, each process |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| stage | gathers | autotuned | weight-grad splits | Inductor options | soft bound | processes | wall "
+             "ms/step, each process | median | max - min | reductions us/step, each process |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for e in combined:
         walls = " / ".join(f"{v:.3f}" for v in e["wall_ms"])
         reductions = " / ".join(f"{v:.1f}" for v in e["reduction_us"])
         lines.append(f"| {e['stage']} | {e['gathers']} | {e['autotune']} | {e['splits']} | {e['inductor_options']} | "
-                     f"{len(e['wall_ms'])} | {walls} | {e['wall_ms_median']:.3f} | "
+                     f"{e['soft_bound']} | {len(e['wall_ms'])} | {walls} | {e['wall_ms_median']:.3f} | "
                      f"{e['wall_ms_max'] - e['wall_ms_min']:.3f} | {reductions} |")
     return lines
 

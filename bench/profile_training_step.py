@@ -11,6 +11,7 @@ means launch gaps dominate and fewer, larger kernels are the way down.
     python bench/profile_training_step.py --tf32 on --autotune table --matmul-shapes   # which matmuls run as ATen
     python bench/profile_training_step.py --tf32 on --autotune table \
         --inductor-options default test_configs.force_filter_reduction_configs=True triton.persistent_reductions=False
+    python bench/profile_training_step.py --tf32 on --autotune table --soft-bound logsumexp pointwise
 
 Inductor picks the launch configuration of each small reduction by timing its candidates when it first runs, so
 the same step can differ between processes (the "reductions" column: Triton reduction kernels' time per step);
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import time
 from collections import defaultdict
@@ -30,6 +32,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from bench_training import random_dataset, timed
+from yoeo_policies import algorithm
 from yoeo_policies.algorithm import YOEOLearner, check_inductor_options
 from yoeo_policies.capture import CapturedStep
 from yoeo_policies.config import YOEOConfig
@@ -76,6 +79,32 @@ def parse_inductor_options(text: str) -> dict[str, object]:
 def options_label(options: dict[str, object]) -> str:
     """The row label of a set of Inductor options."""
     return ",".join(f"{name}={value}" for name, value in options.items()) or "default"
+
+
+def pointwise_soft_upper_bound(bound: torch.Tensor, q_values: torch.Tensor, temperature: float) -> torch.Tensor:
+    """``algorithm.soft_upper_bound`` (Eq. 3's ``T log[exp(Y/T) + sum_k exp(Q_k/T)]``) as element-wise ops over
+    the K + 1 columns instead of a ``logsumexp`` reduction, so that Inductor fuses it into pointwise kernels and
+    has no reduction configuration to pick. The shift is the columns' maximum, detached: it cancels exactly, so
+    the gradient is the same softmax."""
+    columns = [bound, *q_values.unbind(-1)]
+    shift = functools.reduce(torch.maximum, columns).detach()
+    total = functools.reduce(torch.add, [torch.exp((column - shift) / temperature) for column in columns])
+    return shift + temperature * torch.log(total)
+
+
+SOFT_BOUNDS = {"logsumexp": algorithm.soft_upper_bound, "pointwise": pointwise_soft_upper_bound}
+
+
+@contextlib.contextmanager
+def soft_bound(kind: str) -> Iterator[None]:
+    """The stage-2 loss computes its soft upper bound with ``SOFT_BOUNDS[kind]`` while inside (it is compiled
+    at the first step, so the whole row runs inside)."""
+    original = algorithm.soft_upper_bound
+    algorithm.soft_upper_bound = SOFT_BOUNDS[kind]
+    try:
+        yield
+    finally:
+        algorithm.soft_upper_bound = original
 
 
 REDUCTION_KERNEL_PREFIXES = ("triton_per_", "triton_red_")
@@ -149,6 +178,9 @@ def main() -> None:
                         metavar="NAME=VALUE[,NAME=VALUE]",
                         help="sets of further Inductor config values for the compiled losses, one row each "
                              "(YOEOLearner.compile_losses' inductor_options; 'default': none)")
+    parser.add_argument("--soft-bound", nargs="+", default=["logsumexp"], choices=sorted(SOFT_BOUNDS),
+                        help="the regulariser's log-sum-exp as torch.logsumexp (the library's) and/or as "
+                             "element-wise ops over its columns (no reduction kernel)")
     parser.add_argument("--steps", type=int, default=20, help="profiled steps per row")
     parser.add_argument("--timed-steps", type=int, default=1000, help="steps timed for each row's wall time")
     parser.add_argument("--matmul-shapes", action="store_true",
@@ -162,9 +194,10 @@ def main() -> None:
     sampler = NStepSampler(random_dataset(args.obs_dim, args.act_dim, 200_000), device=device)
     rows = []
     variants = [(p, a, b, k, f, o) for a in args.autotune for p in args.tf32 for b in args.blas for k in args.weight_grad_splits
-                for f in (args.split_max_fan_in if k != 1 else [0]) for o in args.inductor_options]
-    for precision, autotune, blas, splits, fan_in, inductor_options in variants:
-        with cuda_matmul_tf32(precision == "on"), preferred_blas(blas):
+                for f in (args.split_max_fan_in if k != 1 else [0]) for o in args.inductor_options
+                for sb in args.soft_bound]
+    for precision, autotune, blas, splits, fan_in, inductor_options, bound_kind in variants:
+        with cuda_matmul_tf32(precision == "on"), preferred_blas(blas), soft_bound(bound_kind):
             config = YOEOConfig(weight_grad_splits=splits, weight_grad_split_max_fan_in=fan_in or None)
             learner = YOEOLearner(args.obs_dim, args.act_dim, config).to(device)
             learner.make_optimizers(capturable=True)
@@ -184,25 +217,25 @@ def main() -> None:
                 shapes = matmul_shapes(step_fn) if args.matmul_shapes else []
                 rows.append({"tf32": precision, "autotune": autotune, "blas": blas, "splits": splits if not fan_in else f"{splits} (fan-in <= {fan_in})", "stage": stage, "gathers": gathers or "-", "wall_ms": wall_ms, "kernels": kernels,
                              "kernel_us": kernel_us, "reduction_us": reduction_us(by_name),
-                             "inductor_options": options_label(inductor_options), "compile_s": compile_s, "gemm_table": learner.gemm_table,
+                             "inductor_options": options_label(inductor_options), "soft_bound": bound_kind, "compile_s": compile_s, "gemm_table": learner.gemm_table,
                              "kernels_by_name": by_name, "aten_matmuls": shapes})
                 print(f"{stage} (gathers {gathers or '-'}), TF32 {precision}, autotune {autotune}, Inductor "
-                      f"{options_label(inductor_options)}: {wall_ms:.3f} ms/step, {kernels} kernels, "
+                      f"{options_label(inductor_options)}, soft bound {bound_kind}: {wall_ms:.3f} ms/step, {kernels} kernels, "
                       f"compiled and captured in {compile_s:.0f} s, gemm table {learner.gemm_table}", flush=True)
                 if args.json:  # after every row, so that a run cut short keeps what it measured
                     with open(args.json, "w") as handle:
                         json.dump({"device": torch.cuda.get_device_name(device), "rows": rows}, handle, indent=2)
     print(f"\nYOEO step profile, {torch.cuda.get_device_name(device)}, torch {torch.__version__}, "
           f"compiled losses: {not args.no_compile}, CUDA graph\n")
-    print("| stage | gathers | TF32 | autotuned | BLAS | weight-grad splits | Inductor options | wall ms/step | kernels/step | "
-          "kernel time us/step | reductions us/step | gaps us/step |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| stage | gathers | TF32 | autotuned | BLAS | weight-grad splits | Inductor options | soft bound | wall ms/step | "
+          "kernels/step | kernel time us/step | reductions us/step | gaps us/step |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['stage']} | {r['gathers']} | {r['tf32']} | {r['autotune']} | {r['blas']} | {r['splits']} | "
-              f"{r['inductor_options']} | {r['wall_ms']:.3f} | {r['kernels']} | {r['kernel_us']:.0f} | "
+              f"{r['inductor_options']} | {r['soft_bound']} | {r['wall_ms']:.3f} | {r['kernels']} | {r['kernel_us']:.0f} | "
               f"{r['reduction_us']:.1f} | {r['wall_ms'] * 1e3 - r['kernel_us']:.0f} |")
     for r in rows:
-        print(f"\n{r['stage']} (gathers {r['gathers']}), TF32 {r['tf32']}, autotuned {r['autotune']}, BLAS {r['blas']}, splits {r['splits']}, Inductor {r['inductor_options']}: costliest kernels (us per step, launches per step)")
+        print(f"\n{r['stage']} (gathers {r['gathers']}), TF32 {r['tf32']}, autotuned {r['autotune']}, BLAS {r['blas']}, splits {r['splits']}, Inductor {r['inductor_options']}, soft bound {r['soft_bound']}: costliest kernels (us per step, launches per step)")
         for name, us, n in r["kernels_by_name"][:10]:
             print(f"  {us:7.1f}  x{n:<3} {name[:110]}")
         if r["aten_matmuls"]:

@@ -41,6 +41,48 @@ def test_reduction_time_counts_only_triton_reduction_kernels(profile_step):
     assert profile_step.reduction_us(kernels) == pytest.approx(17.0)
 
 
+def test_pointwise_soft_bound_gives_the_log_sum_exp_and_its_gradient(profile_step):
+    import torch
+
+    from yoeo_policies.algorithm import soft_upper_bound
+
+    generator = torch.Generator().manual_seed(0)
+    bound = (torch.randn(5, 100, generator=generator) * 30).requires_grad_()
+    q_values = (torch.randn(5, 100, 10, generator=generator) * 30 + 40).requires_grad_()
+    for temperature in (1.0, 0.5):
+        expected = soft_upper_bound(bound, q_values, temperature)
+        got = profile_step.pointwise_soft_upper_bound(bound, q_values, temperature)
+        torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-4)
+        grads = torch.autograd.grad(expected.sum(), (bound, q_values))
+        torch.testing.assert_close(torch.autograd.grad(got.sum(), (bound, q_values)), grads)
+    assert float(q_values.detach().max()) > 100  # exp(Q) alone would overflow float32: the shift is doing its work
+
+
+def test_soft_bound_variant_reaches_the_stage2_loss_and_is_restored(profile_step):
+    import torch
+
+    from yoeo_policies import algorithm
+    from yoeo_policies.config import YOEOConfig
+    from yoeo_policies.data import contextual_bandit_dataset
+    from yoeo_policies.data.nstep import NStepSampler
+
+    calls = []
+    pointwise = profile_step.SOFT_BOUNDS["pointwise"]
+    original = algorithm.soft_upper_bound
+    learner = algorithm.YOEOLearner(2, 1, YOEOConfig(n_step=1))
+    learner.make_optimizers()
+    batch = NStepSampler(contextual_bandit_dataset(200), n=1).sample(16, 5)
+    profile_step.SOFT_BOUNDS["pointwise"] = lambda *a: calls.append(1) or pointwise(*a)
+    try:
+        with profile_step.soft_bound("pointwise"):
+            learner.action_value_step(batch)
+        assert algorithm.soft_upper_bound is original
+        assert len(calls) == 2  # the actor-action and the uniform-action terms
+    finally:
+        profile_step.SOFT_BOUNDS["pointwise"] = pointwise
+    assert torch.isfinite(learner.q.net.layers[0].weight).all()
+
+
 def test_processes_are_compared_row_by_row():
     procs = load_bench_script("profile_processes")
 
@@ -60,5 +102,6 @@ def test_processes_are_compared_row_by_row():
     assert stage2["reduction_us_max"] == 31.5
     assert combined[2]["processes"] == [1]
     lines = procs.table(combined)
-    assert lines[3].startswith("| stage 2 | compiled | table | auto | default | 3 | 0.298 / 0.311 / 0.309 | 0.309 | 0.013 |")
+    assert lines[3].startswith("| stage 2 | compiled | table | auto | default | - | 3 | 0.298 / 0.311 / 0.309 | 0.309 | "
+                               "0.013 |")
     assert lines[3].endswith("| 20.0 / 31.5 / 31.0 |")
