@@ -79,6 +79,7 @@ def main() -> None:
         parser.error("pass --json before '--': each process's JSON is written by this script")
     script = Path(__file__).resolve().parent / "profile_training_step.py"
     runs: list[list[dict[str, Any]]] = []
+    combined: list[dict[str, Any]] = []
     for process in range(args.processes):
         with tempfile.TemporaryDirectory(prefix="yoeo-profile-") as scratch:
             out = Path(scratch) / "profile.json"
@@ -100,7 +101,7 @@ def main() -> None:
                                                             "combined": combined}, indent=2))
             path.with_suffix(".tmp").replace(path)
     print()
-    print("\n".join(table(combine_processes(runs))))
+    print("\n".join(table(combined)))
 
 
 if __name__ == "__main__":

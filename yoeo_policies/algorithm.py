@@ -163,13 +163,11 @@ class YOEOLearner(nn.Module):
             raise ValueError(f"autotune must be 'off', 'table', 'gemm' or 'full', got {autotune!r}")
         options: dict[str, object] = {"fallback_random": True}
         extra = check_inductor_options(inductor_options or {})
-        self.gemm_table = None
+        table_path = None
         if autotune == "table":
-            path = gemm_table.table_for_compile(next(self.parameters()).device, autotune)
-            if path is not None:
-                options.update(gemm_table.table_compile_options(gemm_table.read_table(path)["entries"]))
-                gemm_table.install_table_choices()
-                self.gemm_table = path.name
+            table_path = gemm_table.table_for_compile(next(self.parameters()).device, autotune)
+            if table_path is not None:
+                options.update(gemm_table.table_compile_options(gemm_table.read_table(table_path)["entries"]))
         elif autotune == "gemm":
             options.update({"max_autotune_gemm": True})
         elif autotune == "full":
@@ -179,6 +177,10 @@ class YOEOLearner(nn.Module):
             raise ValueError(f"inductor_options may not set {', '.join(clashes)}: compile_losses(autotune="
                              f"{autotune!r}) sets it")
         options.update(extra)
+        self.gemm_table = None
+        if table_path is not None:
+            gemm_table.install_table_choices()
+            self.gemm_table = table_path.name
         self._value_objective = _compile_with_backward(self._value_objective, options)  # type: ignore[method-assign]
         self.action_value_loss = _compile_with_backward(self.action_value_loss, options)  # type: ignore[method-assign]
         self.actor_loss = _compile_with_backward(self.actor_loss, options)  # type: ignore[method-assign]
