@@ -21,6 +21,7 @@ the same step can differ between processes (the "reductions" column: Triton redu
 from __future__ import annotations
 
 import argparse
+import ast
 import contextlib
 import functools
 import json
@@ -56,8 +57,6 @@ def preferred_blas(name: str) -> Iterator[None]:
 def parse_inductor_options(text: str) -> dict[str, object]:
     """``"default"`` -> ``{}``; ``"a.b=True,c=3"`` -> ``{"a.b": True, "c": 3}`` (values as Python literals, else
     strings), checked against Inductor's config names and types."""
-    import ast
-
     if text == "default":
         return {}
     options: dict[str, object] = {}
@@ -114,6 +113,14 @@ def reduction_us(by_name: list[tuple[str, float, int]]) -> float:
     """Device us per step of the Triton reduction kernels (persistent ``triton_per_*`` and looped
     ``triton_red_*``) among ``kernel_table``'s kernels."""
     return sum(us for name, us, _ in by_name if name.startswith(REDUCTION_KERNEL_PREFIXES))
+
+
+def profile_variants(args: argparse.Namespace) -> list[tuple[str, str, str, object, int, dict[str, object], str]]:
+    """Every profiled learner: (TF32, autotune, BLAS, weight-grad splits, split max fan-in (0: every layer),
+    Inductor options, soft bound), the cross product of the arguments' values (a fan-in only with splits > 1)."""
+    return [(p, a, b, k, f, o, sb) for a in args.autotune for p in args.tf32 for b in args.blas
+            for k in args.weight_grad_splits for f in (args.split_max_fan_in if k != 1 else [0])
+            for o in args.inductor_options for sb in args.soft_bound]
 
 
 def kernel_table(step, steps: int) -> tuple[int, float, list[tuple[str, float, int]]]:
@@ -193,10 +200,7 @@ def main() -> None:
     torch.manual_seed(0)
     sampler = NStepSampler(random_dataset(args.obs_dim, args.act_dim, 200_000), device=device)
     rows = []
-    variants = [(p, a, b, k, f, o) for a in args.autotune for p in args.tf32 for b in args.blas for k in args.weight_grad_splits
-                for f in (args.split_max_fan_in if k != 1 else [0]) for o in args.inductor_options
-                for sb in args.soft_bound]
-    for precision, autotune, blas, splits, fan_in, inductor_options, bound_kind in variants:
+    for precision, autotune, blas, splits, fan_in, inductor_options, bound_kind in profile_variants(args):
         with cuda_matmul_tf32(precision == "on"), preferred_blas(blas), soft_bound(bound_kind):
             config = YOEOConfig(weight_grad_splits=splits, weight_grad_split_max_fan_in=fan_in or None)
             learner = YOEOLearner(args.obs_dim, args.act_dim, config).to(device)

@@ -34,6 +34,17 @@ def test_inductor_options_parse_as_checked_literals(profile_step):
         parse("triton.persistent_reductions=maybe")
 
 
+def test_variants_cross_every_switch_into_one_learner_each(profile_step):
+    args = argparse.Namespace(autotune=["table"], tf32=["on"], blas=["default"], weight_grad_splits=["auto", 1],
+                              split_max_fan_in=[0, 16], inductor_options=[{}, {"x": True}],
+                              soft_bound=["logsumexp", "pointwise"])
+    variants = profile_step.profile_variants(args)
+    assert all(len(v) == 7 for v in variants)
+    assert len(variants) == (2 + 1) * 2 * 2  # splits "auto" with two fan-ins, splits 1 with none
+    assert ("on", "table", "default", 1, 0, {"x": True}, "pointwise") in variants
+    assert not [v for v in variants if v[3] == 1 and v[4] != 0]
+
+
 def test_reduction_time_counts_only_triton_reduction_kernels(profile_step):
     kernels = [("triton_per_fused_add_cat_div_logsumexp_11", 10.6, 1), ("triton_tem_fused_bmm_4", 23.9, 1),
                ("triton_red_fused_sum_9", 6.4, 1), ("void cutlass::Kernel2<...>", 13.0, 1),

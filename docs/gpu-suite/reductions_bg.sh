@@ -2,7 +2,7 @@
 # Inductor times for the regulariser's small log-sum-exp reductions when they first run. Profile the default
 # against Inductor's deterministic pick of one configuration per reduction, each with the library's logsumexp and
 # with the log-sum-exp as element-wise ops (no reduction to pick for), four learners per process, in PROCS fresh
-# processes (default 2; about 160 s each on an H100), each with empty caches, in the background as soon as the
+# processes (default 2; estimated 160 s each on an H100 from session 23's 38 s compilations, not yet measured), each with empty caches, in the background as soon as the
 # code is in /tmp/code; `bash reductions_bg.sh poll` prints progress and copies the JSON and log to $OUT:
 #   bash docs/gpu-suite/reductions_bg.sh [PROCS]      bash docs/gpu-suite/reductions_bg.sh poll
 cd /tmp/code && export PYTHONPATH=/tmp/site:/tmp/code PYTHONUNBUFFERED=1
