@@ -84,23 +84,20 @@ def test_runs_taking_turns_end_where_each_ends_alone(bandit, solo, tmp_path):
     assert plan["configs"]["a-yoeo-s1"]["seed"] == 1 and plan["configs"]["a-bc-s0"]["steps"] == 14
 
 
-def test_runs_with_compiled_losses_take_turns_and_end_as_eager_ones_do(bandit, tmp_path):
-    """Two YOEO runs with compiled losses in one suite (each learner its own compilations) train to the eager
-    suite's weights, to float rounding: the GPU plans can leave ``compile_losses`` at its default."""
-    ends = {}
-    for compiled in (False, True):
-        overrides = _overrides(tiny_yoeo(YOEO_STEPS, compile_losses=compiled))
-        plan = SuitePlan([SuiteRunSpec(f"a-yoeo-s{seed}", "bandit", "yoeo", seed, overrides) for seed in (0, 1)],
-                         chunk_steps=4)
-        result, _ = _suite(plan, tmp_path / f"compiled-{compiled}", bandit)
-        assert result.finished
-        ends[compiled] = {seed: _tensors(tmp_path / f"compiled-{compiled}" / f"a-yoeo-s{seed}") for seed in (0, 1)}
-    for seed in (0, 1):
-        eager, compiled = ends[False][seed], ends[True][seed]
-        assert eager.keys() == compiled.keys()
-        for name in eager:
-            torch.testing.assert_close(compiled[name], eager[name], rtol=1e-5, atol=1e-5, msg=name)
-    assert not all((ends[False][0][k] == ends[False][1][k]).all() for k in ends[False][0]), "seeds differ"
+def test_runs_with_compiled_losses_take_turns_and_end_as_eager_ones_do(bandit, solo, tmp_path):
+    """Two YOEO runs with compiled losses in one suite (each learner its own compilations) train to the weights
+    each eager run reaches alone, to float rounding: the GPU plans can leave ``compile_losses`` at its default."""
+    overrides = _overrides(tiny_yoeo(YOEO_STEPS, compile_losses=True))
+    names = ("a-yoeo-s0", "a-yoeo-s1")
+    plan = SuitePlan([SuiteRunSpec(name, "bandit", "yoeo", seed, overrides) for seed, name in enumerate(names)],
+                     chunk_steps=4)
+    result, _ = _suite(plan, tmp_path / "suite", bandit)
+    assert result.finished
+    for name in names:
+        compiled, eager = _tensors(tmp_path / "suite" / name), _tensors(solo / name)
+        assert compiled.keys() == eager.keys()
+        for key in eager:
+            torch.testing.assert_close(compiled[key], eager[key], rtol=1e-5, atol=1e-5, msg=f"{name}: {key}")
 
 
 def test_a_stopped_suite_resumes_to_the_same_result(bandit, solo, tmp_path):
