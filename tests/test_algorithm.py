@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import json
 import math
 
 import numpy as np
@@ -179,6 +180,24 @@ def test_compile_losses_refuses_unknown_or_clashing_inductor_options():
     with pytest.raises(ValueError, match="may not set max_autotune_gemm"):
         learner.compile_losses(autotune="gemm", inductor_options={"max_autotune_gemm": False})
     assert learner.action_value_loss.__func__ is YOEOLearner.action_value_loss  # nothing was compiled
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"triton.no_such_option": True}, "compile_inductor_options: Inductor has no config value 'triton.no_such_option'"),
+    ({"triton.persistent_reductions": 0}, "triton.persistent_reductions takes a bool"),
+    ({"lookup_table.table": {}}, "compile_inductor_options may not set lookup_table.table: .*autotune='table'"),
+    (["fallback_random"], "compile_inductor_options must map Inductor config names to values"),
+])
+def test_config_refuses_inductor_options_the_compilation_could_not_take(options, message):
+    with pytest.raises(ValueError, match=message):
+        YOEOConfig(compile_inductor_options=options)  # type: ignore[arg-type]
+
+
+def test_config_keeps_its_inductor_options_through_json():
+    config = YOEOConfig(compile_inductor_options={"test_configs.force_filter_reduction_configs": True})
+    again = YOEOConfig.from_dict(json.loads(json.dumps(config.to_dict())))
+    assert again == config and again.compile_inductor_options == config.compile_inductor_options
+    assert YOEOConfig().compile_inductor_options == {}
 
 
 def test_compile_losses_passes_inductor_options_to_its_compilations(monkeypatch):

@@ -130,13 +130,16 @@ def test_the_trainer_compiles_the_losses_with_the_configured_autotuning(monkeypa
     from yoeo_policies.algorithm import YOEOLearner
     from yoeo_policies.cli import build_parser, _config_from_args
 
-    modes: list[str] = []
-    monkeypatch.setattr(YOEOLearner, "compile_losses", lambda self, autotune="off": modes.append(autotune))
-    config = tiny_config(4, compile_losses=True, compile_autotune="gemm")
+    calls: list[tuple[str, object]] = []
+    monkeypatch.setattr(YOEOLearner, "compile_losses",
+                        lambda self, autotune="off", inductor_options=None: calls.append((autotune, inductor_options)))
+    options = {"test_configs.force_filter_reduction_configs": True}
+    config = tiny_config(4, compile_losses=True, compile_autotune="gemm", compile_inductor_options=options)
     train(contextual_bandit_dataset(num_samples=200, seed=0), config, device="cpu", progress=False,
           out_dir=tmp_path / "run")
-    assert modes == ["gemm"]
-    assert json.loads((tmp_path / "run" / "train_config.json").read_text())["yoeo"]["compile_autotune"] == "gemm"
+    assert calls == [("gemm", options)]
+    recorded = json.loads((tmp_path / "run" / "train_config.json").read_text())["yoeo"]
+    assert recorded["compile_autotune"] == "gemm" and recorded["compile_inductor_options"] == options
     args = build_parser().parse_args(["train", "--dataset", "synthetic:hopper", "--out", str(tmp_path / "x"),
                                       "--compile-autotune", "full"])
     assert _config_from_args(args, "synthetic:hopper").compile_autotune == "full"
@@ -159,7 +162,7 @@ def test_the_run_records_the_gemm_table_it_compiles_with(monkeypatch, tmp_path):
     table = gemm_table.write_table({"format": gemm_table.TABLE_FORMAT, "capability": "sm90", "torch": "2.11.0",
                                     "entries": entries, "entries_sha256": gemm_table.entries_sha256(entries)},
                                    tmp_path / "tables" / "sm90.json")
-    monkeypatch.setattr(YOEOLearner, "compile_losses", lambda self, autotune="off": None)
+    monkeypatch.setattr(YOEOLearner, "compile_losses", lambda self, autotune="off", inductor_options=None: None)
     monkeypatch.setattr(gemm_table, "find_table", lambda device: table)
     records = {}
     for mode in ("table", "off"):

@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from . import gemm_table
-from .config import YOEOConfig
+from .config import YOEOConfig, check_inductor_options
 from .data.nstep import NStepBatch, NStepSampler
 from .nn import (ActionValueEnsemble, DeterministicActor, QuantileValueEnsemble, kernels_and_biases,
                  set_weight_grad_splits)
@@ -61,24 +61,6 @@ def lookup_value_levels(table: torch.Tensor, indices: torch.Tensor) -> torch.Ten
     table row ``e``) -> ``(E, B, 3)``.
     """
     return torch.gather(table, 1, indices.unsqueeze(-1).expand(-1, -1, table.shape[-1]))
-
-
-def check_inductor_options(options: Mapping[str, object]) -> dict[str, object]:
-    """``options`` as a dict, once every name is one of Inductor's config values (dotted: ``triton.x``) and
-    every value has that config value's type; raises ``ValueError`` naming the first that is not."""
-    import torch._inductor.config as inductor_config
-
-    known = inductor_config.get_config_copy()
-    checked: dict[str, object] = {}
-    for name, value in options.items():
-        if name not in known:
-            raise ValueError(f"inductor_options: Inductor has no config value {name!r}")
-        default = known[name]
-        if default is not None and not isinstance(value, type(default)):
-            raise ValueError(f"inductor_options: {name} takes a {type(default).__name__} "
-                             f"(its default is {default!r}), got {value!r}")
-        checked[name] = value
-    return checked
 
 
 def _compile_with_backward(fn: Callable[..., Any], options: dict[str, object]) -> Callable[..., Any]:
@@ -156,13 +138,15 @@ class YOEOLearner(nn.Module):
         - ``"off"``: none of these.
 
         ``inductor_options``: further Inductor config values for these compilations, by their dotted names
-        (``{"triton.persistent_reductions": False}``), e.g. to profile how the small reductions are launched.
-        A name Inductor does not have, or one that this method sets itself, is refused.
+        (``{"triton.persistent_reductions": False}``), e.g. to profile how the small reductions are launched
+        (training passes ``YOEOConfig.compile_inductor_options``). A name Inductor does not have, a value of
+        another type, or a name that this method sets itself (``config.COMPILE_OPTIONS_SET_BY_AUTOTUNE``) is
+        refused before anything is compiled.
         """
         if autotune not in ("off", "table", "gemm", "full"):
             raise ValueError(f"autotune must be 'off', 'table', 'gemm' or 'full', got {autotune!r}")
         options: dict[str, object] = {"fallback_random": True}
-        extra = check_inductor_options(inductor_options or {})
+        extra = check_inductor_options(inductor_options or {}, autotune)
         table_path = None
         if autotune == "table":
             table_path = gemm_table.table_for_compile(next(self.parameters()).device, autotune)
@@ -172,10 +156,6 @@ class YOEOLearner(nn.Module):
             options.update({"max_autotune_gemm": True})
         elif autotune == "full":
             options.update({"max_autotune": True, "max_autotune_gemm": True})
-        clashes = sorted(set(extra) & set(options))
-        if clashes:
-            raise ValueError(f"inductor_options may not set {', '.join(clashes)}: compile_losses(autotune="
-                             f"{autotune!r}) sets it")
         options.update(extra)
         self.gemm_table = None
         if table_path is not None:

@@ -82,6 +82,42 @@ class NonParametricConfig:
     index: Literal["auto", "exact", "ivf", "hnsw"] = "auto"  # exact on CUDA, faiss IVF (approximate) on the CPU
 
 
+# Inductor config values that ``YOEOLearner.compile_losses(autotune)`` sets itself, so extra options may not
+COMPILE_OPTIONS_SET_BY_AUTOTUNE: dict[str, frozenset[str]] = {
+    "off": frozenset({"fallback_random"}),
+    "table": frozenset({"fallback_random", "max_autotune_gemm", "lookup_table.table"}),
+    "gemm": frozenset({"fallback_random", "max_autotune_gemm"}),
+    "full": frozenset({"fallback_random", "max_autotune", "max_autotune_gemm"}),
+}
+
+
+def check_inductor_options(options: Mapping[str, object], autotune: str | None = None) -> dict[str, object]:
+    """``options`` as a dict, once every name is one of Inductor's config values (dotted: ``triton.x``) and
+    every value has that config value's type, and (with ``autotune``) none is a name that
+    ``compile_losses(autotune)`` sets itself; raises ``ValueError`` naming the first that is not."""
+    if not isinstance(options, Mapping):
+        raise ValueError(f"inductor_options must map Inductor config names to values, got {options!r}")
+    checked: dict[str, object] = dict(options)
+    if not checked:
+        return checked
+    import torch._inductor.config as inductor_config
+
+    known = inductor_config.get_config_copy()
+    for name, value in checked.items():
+        if name not in known:
+            raise ValueError(f"inductor_options: Inductor has no config value {name!r}")
+        default = known[name]
+        if default is not None and not isinstance(value, type(default)):
+            raise ValueError(f"inductor_options: {name} takes a {type(default).__name__} "
+                             f"(its default is {default!r}), got {value!r}")
+    if autotune is not None:
+        clashes = sorted(set(checked) & COMPILE_OPTIONS_SET_BY_AUTOTUNE[autotune])
+        if clashes:
+            raise ValueError(f"inductor_options may not set {', '.join(clashes)}: compile_losses(autotune="
+                             f"{autotune!r}) sets it")
+    return checked
+
+
 @dataclass
 class YOEOConfig:
     """The whole YOEO configuration; defaults are the paper's (Goo & Niekum 2021, Table A.1)."""
@@ -102,6 +138,10 @@ class YOEOConfig:
     # where the table has none or on the CPU), "gemm" Inductor's autotuning (minutes of compilation), "full" every
     # kernel tuned, "off" BLAS only
     compile_autotune: Literal["off", "table", "gemm", "full"] = "table"
+    # further Inductor config values for the compiled losses, by dotted name, e.g.
+    # {"test_configs.force_filter_reduction_configs": true}: each reduction's launch configuration picked without
+    # timing, so the same in every process (docs/benchmarks/2026-12-25-s24/)
+    compile_inductor_options: dict[str, Any] = field(default_factory=dict)
     tf32: bool = True  # CUDA float32 matmuls on TF32 tensor cores, as TensorFlow (the authors') does by default
     # row blocks of the ensembles' weight-gradient matmuls (GPU occupancy; same maths); "auto": 3 on CUDA with compiled
     # losses (the measured case), else 1
@@ -154,6 +194,10 @@ class YOEOConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(f"invalid YOEOConfig: {message}")
+        try:
+            check_inductor_options(self.compile_inductor_options, self.compile_autotune)
+        except ValueError as error:
+            raise ValueError(f"invalid YOEOConfig: compile_{error}") from None
 
     def compiles_losses_on(self, device: Any) -> bool:
         """Resolve ``compile_losses`` for a device. ``"auto"`` compiles on CUDA, and on the CPU when a stage runs at

@@ -648,7 +648,8 @@ class YOEORun(StagedRun):
         self.learner: YOEOLearner = YOEOLearner(dataset.obs_dim, dataset.act_dim, config).to(device)
         self.learner.make_optimizers(capturable=should_capture(config.capture, device))
         if compiled_losses:
-            self.learner.compile_losses(autotune=config.compile_autotune)
+            self.learner.compile_losses(autotune=config.compile_autotune,
+                                        inductor_options=config.compile_inductor_options)
         self.log = MetricsLog(out_path)
         self.report: dict[str, Any] = {}
         rows, self.report["mc_returns"] = diagnostics.diagnostic_rows(sampler, config.diagnostics_states, config.gamma,
