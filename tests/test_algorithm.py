@@ -193,6 +193,20 @@ def test_config_refuses_inductor_options_the_compilation_could_not_take(options,
         YOEOConfig(compile_inductor_options=options)  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize("autotune", ["off", "gemm", "full", "table"])
+def test_the_names_refused_per_autotune_mode_are_those_compile_losses_sets(monkeypatch, autotune):
+    import yoeo_policies.algorithm as algorithm
+    from yoeo_policies import gemm_table
+    from yoeo_policies.config import COMPILE_OPTIONS_SET_BY_AUTOTUNE
+
+    seen = []
+    monkeypatch.setattr(algorithm, "_compile_with_backward", lambda fn, options: seen.append(set(options)) or fn)
+    monkeypatch.setattr(gemm_table, "table_for_compile", lambda device, mode: None)
+    YOEOLearner(2, 1, YOEOConfig()).compile_losses(autotune=autotune)
+    expected = seen[0] | (set(gemm_table.table_compile_options({})) if autotune == "table" else set())
+    assert COMPILE_OPTIONS_SET_BY_AUTOTUNE[autotune] == expected
+
+
 def test_config_keeps_its_inductor_options_through_json():
     config = YOEOConfig(compile_inductor_options={"test_configs.force_filter_reduction_configs": True})
     again = YOEOConfig.from_dict(json.loads(json.dumps(config.to_dict())))

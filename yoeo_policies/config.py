@@ -91,12 +91,14 @@ COMPILE_OPTIONS_SET_BY_AUTOTUNE: dict[str, frozenset[str]] = {
 }
 
 
-def check_inductor_options(options: Mapping[str, object], autotune: str | None = None) -> dict[str, object]:
+def check_inductor_options(options: Mapping[str, object], autotune: str | None = None,
+                           label: str = "inductor_options") -> dict[str, object]:
     """``options`` as a dict, once every name is one of Inductor's config values (dotted: ``triton.x``) and
     every value has that config value's type, and (with ``autotune``) none is a name that
-    ``compile_losses(autotune)`` sets itself; raises ``ValueError`` naming the first that is not."""
+    ``compile_losses(autotune)`` sets itself; raises ``ValueError`` naming the first that is not (and the
+    options as ``label``)."""
     if not isinstance(options, Mapping):
-        raise ValueError(f"inductor_options must map Inductor config names to values, got {options!r}")
+        raise ValueError(f"{label} must map Inductor config names to values, got {options!r}")
     checked: dict[str, object] = dict(options)
     if not checked:
         return checked
@@ -105,15 +107,15 @@ def check_inductor_options(options: Mapping[str, object], autotune: str | None =
     known = inductor_config.get_config_copy()
     for name, value in checked.items():
         if name not in known:
-            raise ValueError(f"inductor_options: Inductor has no config value {name!r}")
+            raise ValueError(f"{label}: Inductor has no config value {name!r}")
         default = known[name]
         if default is not None and not isinstance(value, type(default)):
-            raise ValueError(f"inductor_options: {name} takes a {type(default).__name__} "
+            raise ValueError(f"{label}: {name} takes a {type(default).__name__} "
                              f"(its default is {default!r}), got {value!r}")
     if autotune is not None:
         clashes = sorted(set(checked) & COMPILE_OPTIONS_SET_BY_AUTOTUNE[autotune])
         if clashes:
-            raise ValueError(f"inductor_options may not set {', '.join(clashes)}: compile_losses(autotune="
+            raise ValueError(f"{label} may not set {', '.join(clashes)}: compile_losses(autotune="
                              f"{autotune!r}) sets it")
     return checked
 
@@ -195,9 +197,9 @@ class YOEOConfig:
             if not ok:
                 raise ValueError(f"invalid YOEOConfig: {message}")
         try:
-            check_inductor_options(self.compile_inductor_options, self.compile_autotune)
+            check_inductor_options(self.compile_inductor_options, self.compile_autotune, "compile_inductor_options")
         except ValueError as error:
-            raise ValueError(f"invalid YOEOConfig: compile_{error}") from None
+            raise ValueError(f"invalid YOEOConfig: {error}") from None
 
     def compiles_losses_on(self, device: Any) -> bool:
         """Resolve ``compile_losses`` for a device. ``"auto"`` compiles on CUDA, and on the CPU when a stage runs at
