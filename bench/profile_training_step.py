@@ -35,9 +35,8 @@ from torch.profiler import ProfilerActivity, profile
 from bench_training import random_dataset, timed
 from yoeo_policies import algorithm
 from yoeo_policies.algorithm import YOEOLearner
-from yoeo_policies.config import check_inductor_options
 from yoeo_policies.capture import CapturedStep
-from yoeo_policies.config import YOEOConfig
+from yoeo_policies.config import YOEOConfig, check_inductor_options
 from yoeo_policies.data.nstep import NStepSampler
 from yoeo_policies.steps import training_step
 from yoeo_policies.trainer import cuda_matmul_tf32

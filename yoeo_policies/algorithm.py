@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from . import gemm_table
-from .config import YOEOConfig, check_inductor_options
+from .config import COMPILE_OPTIONS_SET_BY_AUTOTUNE, YOEOConfig, check_inductor_options
 from .data.nstep import NStepBatch, NStepSampler
 from .nn import (ActionValueEnsemble, DeterministicActor, QuantileValueEnsemble, kernels_and_biases,
                  set_weight_grad_splits)
@@ -140,10 +140,10 @@ class YOEOLearner(nn.Module):
         ``inductor_options``: further Inductor config values for these compilations, by their dotted names
         (``{"triton.persistent_reductions": False}``), e.g. to profile how the small reductions are launched
         (training passes ``YOEOConfig.compile_inductor_options``). A name Inductor does not have, a value of
-        another type, or a name that this method sets itself (``config.COMPILE_OPTIONS_SET_BY_AUTOTUNE``) is
+        another type, or a name that this method sets itself (:data:`COMPILE_OPTIONS_SET_BY_AUTOTUNE`) is
         refused before anything is compiled.
         """
-        if autotune not in ("off", "table", "gemm", "full"):
+        if autotune not in COMPILE_OPTIONS_SET_BY_AUTOTUNE:
             raise ValueError(f"autotune must be 'off', 'table', 'gemm' or 'full', got {autotune!r}")
         options: dict[str, object] = {"fallback_random": True}
         extra = check_inductor_options(inductor_options or {}, autotune)
