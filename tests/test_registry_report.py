@@ -38,13 +38,14 @@ def test_rows_hold_the_published_seed_scores_steps_and_the_data_score(tmp_path: 
     assert hopper.nonparametric.values == tuple(pytest.approx(seed["nonparametric"]) for seed in yoeo)
     assert hopper.bc.values == tuple(pytest.approx(seed["bc"]) for seed in bc)
     assert hopper.bc.n == 3  # seed 0 merged from the revision before (yoeo suite-publish --merge-seeds-from)
-    assert hopper.actor.n == hopper.nonparametric.n == 3  # seed 1 merged from @r3
+    assert hopper.actor.n == hopper.nonparametric.n == 2  # seeds 0 and 1, from two suites published together
+    assert [seed["suite"] for seed in yoeo] == ["suite_hopper1m", "suite_hopper1m_s1"]
     assert walker.bc.n == 0 and walker.actor.n == 1  # no BC revision was copied for walker2d-random
-    assert hopper.steps == {"yoeo": [[200000, 786800]], "bc": [117400]}  # the published seed's checkpoint
+    assert hopper.steps == {"yoeo": [[1000000, 1000000]], "bc": [117400]}  # the published seed's checkpoint
     assert hopper.data_score == pytest.approx(20.0, abs=0.1) and "manifest" in hopper.data_score_source
     assert hopper.paper is not None and hopper.paper.yoeo_actor == pytest.approx(71.9)
     assert "3 revisions" in report.notes[0] and str(root) in report.notes[0]
-    assert "| `yoeo-gen/hopper/medium-v0` | hopper-medium | 200k+786.8k / 117.4k |" in report.markdown()
+    assert "| `yoeo-gen/hopper/medium-v0` | hopper-medium | 1M+1M / 117.4k |" in report.markdown()
 
 
 def test_revisions_without_per_seed_scores_are_left_out_and_named(tmp_path: Path) -> None:
@@ -71,7 +72,7 @@ def test_cli_writes_the_table_chart_and_json(tmp_path: Path, capsys: pytest.Capt
                  "--out-png", str(out / "t.png"), "--out-json", str(out / "t.json")]) == 0
     assert "hopper-medium" in capsys.readouterr().out
     assert (out / "t.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert json.loads((out / "t.json").read_text())["rows"][0]["actor"]["n"] == 3
+    assert json.loads((out / "t.json").read_text())["rows"][0]["actor"]["n"] == len(published_seeds("hopper-medium-gen"))
     assert "hopper-medium" in (out / "t.md").read_text()
     assert main(["registry", "report", "--registry", str(tmp_path / "empty")]) == 2
 

@@ -466,3 +466,96 @@ def test_publish_refuses_seeds_it_cannot_merge_and_publishes_nothing(suite, tmp_
                  "--merge-seeds-from", f"{YOEO_ID}@r9"]) == 2
     assert "no such revision" in capsys.readouterr().err
     assert _files(registry) == before
+
+
+def _suite_with(out, dest, names, **options):
+    """A copy of the suite at ``dest`` holding only the runs ``names`` (the evaluations' options changed as
+    given)."""
+    import shutil
+
+    shutil.copytree(out, dest)
+    status = json.loads((dest / "suite.json").read_text())
+    status["runs"] = [r for r in status["runs"] if r["name"] in names]
+    (dest / "suite.json").write_text(json.dumps(status))
+    for path in dest.glob("*/eval/*.json"):
+        payload = json.loads(path.read_text())
+        if options and "suite_eval" in payload:
+            payload["suite_eval"]["options"].update(options)
+            path.write_text(json.dumps(payload))
+    return dest
+
+
+def test_publish_takes_the_seeds_of_several_suites_as_one_revision(suite, data, tmp_path, capsys):
+    """Seed 0 trained in one suite and seed 1 in another (another generation of the data): one revision per id
+    with both seeds, each record naming its suite and data, the lowest seed's checkpoint published; again, nothing
+    new."""
+    import math
+
+    from yoeo_policies.suite_publish import publish_suite
+
+    out, _ = suite
+    first = _suite_with(out, tmp_path / "suite_a", {RUNS[0], RUNS[2]})
+    second = _suite_with(out, tmp_path / "suite_b", {RUNS[1], RUNS[3]})
+    other_sha = "cd" * 32
+    for path in second.glob("*/eval/*.json"):
+        payload = json.loads(path.read_text())
+        if "suite_eval" in payload:
+            payload["suite_eval"]["dataset"]["sha256"] = other_sha
+            path.write_text(json.dumps(payload))
+    registry = tmp_path / "registry"
+    assert main(["suite-publish", str(second), str(first), "--registry", str(registry)]) == 0
+    printed = [line.split() for line in capsys.readouterr().out.splitlines()[1:]]
+    assert [(line[0], line[1], line[4]) for line in printed] == [(f"{BC_ID}@r1", "published", "(0,1)"),
+                                                                 (f"{YOEO_ID}@r1", "published", "(0,1)")]
+    revision = registry / "yoeo" / "hopper-medium-tiny-gen" / "r1"
+    results = json.loads((revision / "eval_results.json").read_text())
+    assert results["policy"] == f"{RUNS[0]}/nonparametric", "the lowest seed of both suites is published"
+    a0, a1 = _mean_score(out, RUNS[0], "actor"), _mean_score(out, RUNS[1], "actor")
+    n0, n1 = _mean_score(out, RUNS[0], "nonparametric"), _mean_score(out, RUNS[1], "nonparametric")
+    assert results["suite"]["seeds"] == [
+        {"run": RUNS[0], "seed": 0, "actor": a0, "nonparametric": n0, "suite": "suite_a",
+         "dataset_sha256": data.sha256()},
+        {"run": RUNS[1], "seed": 1, "actor": a1, "nonparametric": n1, "suite": "suite_b", "dataset_sha256": other_sha}]
+    assert results["suite"]["summary"]["actor"] == pytest.approx(
+        {"mean": (a0 + a1) / 2, "std": abs(a0 - a1) / math.sqrt(2), "n": 2})
+    card = (revision / "README.md").read_text()
+    assert "the lowest seed of these suites" in card
+    assert f"| `suite_a/{RUNS[0]}` | 0 | {a0:.1f} | {n0:.1f} |" in card
+    assert f"| `suite_b/{RUNS[1]}` | 1 | {a1:.1f} | {n1:.1f} |" in card
+    assert "trained in 2 suites" in card and "Evaluation: 2 episodes per seed" in card
+    assert f"seed 0 (suite `suite_a`) on sha256 `{data.sha256()}`" in card
+    assert f"seed 1 (suite `suite_b`) on sha256 `{other_sha}`" in card
+    bc = json.loads((registry / "yoeo" / "hopper-medium-tiny-gen-bc" / "r1" / "eval_results.json").read_text())
+    assert [(s["run"], s["suite"]) for s in bc["suite"]["seeds"]] == [(RUNS[2], "suite_a"), (RUNS[3], "suite_b")]
+
+    before = _files(registry)
+    again = publish_suite([first, second], registry)
+    assert [(p.policy_id, p.status) for p in again] == [(f"{BC_ID}@r1", "unchanged"), (f"{YOEO_ID}@r1", "unchanged")]
+    assert _files(registry) == before
+
+
+def test_publish_refuses_suites_whose_seeds_do_not_add_up(suite, tmp_path, capsys):
+    """Two suites named alike, a training seed in two suites, seeds evaluated with other options: refused, naming
+    the runs, and nothing is published."""
+    from yoeo_policies.suite_publish import publish_suite
+
+    out, _ = suite
+    first = _suite_with(out, tmp_path / "suite_a", {RUNS[0], RUNS[2]})
+    again = _suite_with(out, tmp_path / "suite_c", {RUNS[0], RUNS[1]})
+    other_episodes = _suite_with(out, tmp_path / "suite_d", {RUNS[1], RUNS[3]}, episodes=3)
+    (tmp_path / "elsewhere").mkdir()
+    same_name = _suite_with(out, tmp_path / "elsewhere" / "suite_a", {RUNS[1], RUNS[3]})
+    registry = tmp_path / "registry"
+    cases = [
+        ([first, same_name], r"two suite directories are named 'suite_a'"),
+        ([first, again], rf"runs 'suite_a/{RUNS[0]}' and 'suite_c/{RUNS[0]}' both have training seed 0"),
+        ([first, other_episodes], rf"run 'suite_a/{RUNS[2]}' was evaluated with .*'episodes': 2.* and run "
+                                  rf"'suite_d/{RUNS[3]}' with .*'episodes': 3"),
+    ]
+    for dirs, message in cases:
+        with pytest.raises(SuiteEvalError, match=message):
+            publish_suite(dirs, registry)
+        assert _files(registry) == {}, message
+    assert main(["suite-publish", str(first), str(again), "--registry", str(registry)]) == 2
+    assert "both have training seed 0" in capsys.readouterr().err
+    assert _files(registry) == {}

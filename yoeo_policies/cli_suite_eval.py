@@ -77,7 +77,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         description="Publish ORG/<dataset>-gen (YOEO, default policy: non-parametric) and ORG/<dataset>-gen-bc "
                     "per evaluated dataset: the lowest training seed's checkpoint, with its eval_results.json and "
                     "every seed's scores in the model card.")
-    p.add_argument("out", help="the train-suite directory (evaluated by yoeo suite-evaluate)")
+    p.add_argument("out", nargs="+", help="the train-suite directory (evaluated by yoeo suite-evaluate); several "
+                   "publish their seeds of a dataset together (their directory names must differ)")
     p.add_argument("--registry", required=True, help="registry root to publish into")
     p.add_argument("--org", default="yoeo", help="organisation part of the ids (default yoeo)")
     p.add_argument("--slim", action="store_true", help="publish slim checkpoints (no value ensemble/optimiser state)")

@@ -23,11 +23,15 @@ added to the new revision's ``suite.seeds`` and its mean and spread. A merged re
 where it came from (``"from": "yoeo/hopper-medium-gen@r3"``; records of this suite have no ``from``) and with what
 it was evaluated (``options``, ``storage_dtype``); once seeds are merged every record names the sha256 of the data
 it was trained on (``dataset_sha256``: data regenerated from the same recipe on another machine differ in it), and
-the model card says which seeds come from which revision, which data and which evaluation.
+the model card says which seeds come from which revision, which data and which evaluation. Seeds trained in
+separate ``train-suite`` processes of one session publish together from their suite directories (``yoeo
+suite-publish DIR DIR ...``): each record names its suite (``"suite": "suite_hopper1m_s1"``) and its data's sha256.
+Within a dataset and algorithm a training seed may appear once and every seed must have been evaluated alike.
 
     yoeo suite-publish runs/ --registry ~/.cache/yoeo-policies/registry --org yoeo --slim
     yoeo suite-publish runs/s19 --registry R --slim --storage-dtype float16 \
         --merge-seeds-from yoeo/hopper-medium-gen@r3 yoeo/hopper-medium-gen-bc@r2
+    yoeo suite-publish runs/s25/suite_hopper1m runs/s25/suite_hopper1m_s1 --registry R --slim --storage-dtype float16
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ from pathlib import PurePath
 from typing import Any, Mapping, Sequence
 
 from .registry import PolicyId, PolicyNotFoundError, Registry, RegistryEntry, parse_policy_id
-from .suite_eval import SUITE_POLICY_KINDS, SuiteEvalError, SuiteRun, read_eval, read_suite
+from .suite_eval import SUITE_POLICY_KINDS, SuiteEvalError, SuiteRun, read_eval, read_suite, suite_dirs
 from .suite_report import PAPER_TABLE1, SeedStat, d4rl_name, published_name
 
 #: The policy ``load_policy(id)`` gives for each algorithm's published id.
@@ -115,13 +119,15 @@ def _dataset_sha(payloads: Mapping[str, Mapping[str, Any]]) -> str | None:
 
 def _suite_block(members: Sequence[tuple[SuiteRun, dict[str, dict[str, Any]]]], chosen: SuiteRun,
                  source_files: Mapping[str, Any], slim: bool,
-                 merged: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
+                 merged: Sequence[Mapping[str, Any]] = (), several_suites: bool = False) -> dict[str, Any]:
     """What ``suite`` of the published ``eval_results.json`` records (the storage dtype only when not float32, so
     that float32 publications compare equal to those made before float16 storage existed). ``merged``: seed
-    records of earlier revisions (:func:`_merged_records`); with them every record names its data's sha256."""
+    records of earlier revisions (:func:`_merged_records`); with them, or with members from ``several_suites``,
+    every record names its data's sha256, and with ``several_suites`` its suite directory's name."""
     kinds = chosen.policy_kinds
     seeds = [{"run": run.name, "seed": run.seed, **{kind: _score(payloads.get(kind)) for kind in kinds},
-              **({"dataset_sha256": _dataset_sha(payloads)} if merged else {})}
+              **({"suite": run.run_dir.parent.name} if several_suites else {}),
+              **({"dataset_sha256": _dataset_sha(payloads)} if merged or several_suites else {})}
              for run, payloads in members]
     seeds = sorted([*seeds, *(dict(record) for record in merged)], key=lambda s: (s["seed"], s["run"]))
     summary = {}
@@ -210,7 +216,8 @@ def _seeds_text(records: Sequence[Mapping[str, Any]]) -> str:
     """``seeds 0, 2 (this suite) and 1 (`yoeo/x@r3`)``: training seeds by where their records come from."""
     sources: dict[str, list[str]] = {}
     for record in records:
-        source = f"`{record['from']}`" if record.get("from") else "this suite"
+        source = (f"`{record['from']}`" if record.get("from") else
+                  f"suite `{record['suite']}`" if record.get("suite") else "this suite")
         sources.setdefault(source, []).append(str(record["seed"]))
     parts = [f"{', '.join(seeds)} ({source})" for source, seeds in sources.items()]
     return ("seed " if len(records) == 1 else "seeds ") + " and ".join(parts)
@@ -249,10 +256,17 @@ def _merge_notes(block: Mapping[str, Any], dataset: str) -> list[str]:
         parts = [f"{_seeds_text(group)}: {_evaluation_text(*_evaluation_of(group[0], block))}" for group in evaluations]
         lines += ["", "The seeds were not all evaluated alike, so their scores compare only roughly: "
                       + "; ".join(parts) + "."]
+    return lines + _data_notes(records, dataset)
+
+
+def _data_notes(records: Sequence[Mapping[str, Any]], dataset: str) -> list[str]:
+    """Which data each seed was trained on (the records name their data's sha256)."""
+    lines: list[str] = []
     data = _grouped(records, lambda r: r.get("dataset_sha256"))
     if len(data) == 1:
         sha = data[0][0].get("dataset_sha256")
-        lines += ["", f"All {len(records)} seeds were trained on the same data: `{dataset}`, sha256 `{sha}`."]
+        every = "Both" if len(records) == 2 else f"All {len(records)}"
+        lines += ["", f"{every} seeds were trained on the same data: `{dataset}`, sha256 `{sha}`."]
     else:
         parts = [f"{_seeds_text(group)} on sha256 `{group[0].get('dataset_sha256') or 'unrecorded'}`"
                  for group in data]
@@ -270,17 +284,20 @@ def _alike(block: Mapping[str, Any]) -> bool:
 def _card_notes(block: Mapping[str, Any], dataset: str, algorithm: str) -> list[str]:
     kinds = list(block["summary"])
     merged = any(seed.get("from") for seed in block["seeds"])
+    several = any(seed.get("suite") for seed in block["seeds"])
+    of = "these suites" if several else "this suite" if merged else "the suite"
     lines = ["## Suite results (all training seeds)", "",
              f"Published: the checkpoint of run `{block['published_run']}` (training seed {block['published_seed']}, "
-             f"the lowest seed of {'this' if merged else 'the'} suite); `eval_results.json` holds its evaluation of "
+             f"the lowest seed of {of}); `eval_results.json` holds its evaluation of "
              "the default policy. "
              "D4RL-normalised scores, each seed's mean over its evaluation episodes:", "",
              "| run | seed | " + ("from | " if merged else "") + " | ".join(_KIND_LABELS[k] for k in kinds) + " |",
              "|---|---|" + "---|" * (len(kinds) + merged)]
     for seed in block["seeds"]:
         cells = ["-" if seed[k] is None else f"{seed[k]:.1f}" for k in kinds]
-        source = (f"`{seed['from']}` | " if seed.get("from") else "this suite | ") if merged else ""
-        lines.append(f"| `{seed['run']}` | {seed['seed']} | {source}" + " | ".join(cells) + " |")
+        source = (f"`{seed['from']}` | " if seed.get("from") else f"{of} | ") if merged else ""
+        run = f"{seed['suite']}/{seed['run']}" if seed.get("suite") else seed["run"]
+        lines.append(f"| `{run}` | {seed['seed']} | {source}" + " | ".join(cells) + " |")
     cells = []
     for kind in kinds:
         stat = block["summary"][kind]
@@ -294,6 +311,10 @@ def _card_notes(block: Mapping[str, Any], dataset: str, algorithm: str) -> list[
                       f"backend, episode i reset with seed {options.get('seed')} + i{limit}."]
     if merged:
         lines += _merge_notes(block, dataset)
+    elif several:
+        lines += ["", f"The seeds were trained in {len({seed['suite'] for seed in block['seeds']})} suites "
+                      "(separate `yoeo train-suite` processes) and published together."]
+        lines += _data_notes(block["seeds"], dataset)
     name = d4rl_name(dataset)
     paper = PAPER_TABLE1.get(name) if name else None
     if paper is not None:
@@ -309,7 +330,7 @@ def _card_notes(block: Mapping[str, Any], dataset: str, algorithm: str) -> list[
 
 
 def publish_suite(
-    out_dir: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
     registry_dir: str | os.PathLike[str],
     *,
     org: str = "yoeo",
@@ -321,7 +342,9 @@ def publish_suite(
     """Publish one YOEO and one BC id per evaluated dataset of a suite (see the module docstring).
 
     Args:
-        out_dir: the suite directory, evaluated by ``yoeo suite-evaluate``.
+        out_dir: the suite directory, evaluated by ``yoeo suite-evaluate``, or several: seeds of one dataset
+            trained in separate ``train-suite`` processes publish as one revision, each seed record naming its
+            suite (its directory's name, so the names must differ) and the sha256 of its data.
         registry_dir: the registry root to publish into.
         org: the ids' organisation part.
         slim: publish slim checkpoints (:meth:`Registry.publish`'s ``slim``: YOEO's ``q`` and ``actor`` without
@@ -333,17 +356,28 @@ def publish_suite(
             publishes, whose seed records join the new revision's (see the module docstring).
 
     Raises:
-        SuiteEvalError: not a suite directory, unknown runs, or nothing evaluated to publish; a revision to merge
-            that does not exist, has no per-seed scores, is of another dataset, environment or algorithm, or of
-            an id this suite does not publish; a training seed listed both here and in a merged revision (or in
-            two merged ones). Nothing is published then.
+        SuiteEvalError: not a suite directory (or two named alike), unknown runs, or nothing evaluated to publish;
+            two runs of a dataset and algorithm with the same training seed or evaluated with different options;
+            a revision to merge that does not exist, has no per-seed scores, is of another dataset, environment
+            or algorithm, or of an id this suite does not publish; a training seed listed both here and in a
+            merged revision (or in two merged ones). Nothing is published then.
         RegistryError / CheckpointError / InvalidEvalResultsError: what :meth:`Registry.publish` raises.
     """
     from .checkpoint import read_config
 
     if storage_dtype != "float32" and not slim:
         raise SuiteEvalError(f"storage dtype {storage_dtype} is for slim revisions: pass slim=True (--slim) with it")
-    all_runs = read_suite(out_dir, storage_dtype)
+    dirs = suite_dirs(out_dir)
+    if not dirs:
+        raise SuiteEvalError("no suite directory given")
+    names = [d.name for d in dirs]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise SuiteEvalError(f"two suite directories are named {twice[0]!r}: the published seed records name each "
+                             "run's suite by its directory's name, so the suites' names must differ")
+    several_suites = len(dirs) > 1
+    all_runs = [run for d in dirs for run in read_suite(d, storage_dtype)]
+    where = " ".join(map(str, dirs))
     if runs:
         known = {r.name for r in all_runs}
         unknown = [n for n in runs if n not in known]
@@ -355,8 +389,8 @@ def publish_suite(
     if not groups:
         of_copy, flag = ("", "") if storage_dtype == "float32" else (f" of its {storage_dtype} copy",
                                                                       f" --storage-dtype {storage_dtype}")
-        raise SuiteEvalError(f"nothing to publish in {out_dir}: no run has evaluation results{of_copy} (run `yoeo "
-                             f"suite-evaluate {out_dir}{flag}` first)")
+        raise SuiteEvalError(f"nothing to publish in {where}: no run has evaluation results{of_copy} (run `yoeo "
+                             f"suite-evaluate DIR{flag}` on each suite first)")
     registry = Registry(registry_dir)
     # everything is read and checked before anything is published: a refused merge leaves the registry as it was
     planned = []
@@ -365,7 +399,8 @@ def publish_suite(
         candidates = [m for m in members if default in m[1]]
         if not candidates:
             raise SuiteEvalError(f"dataset {dataset!r} ({algorithm}): no run has an evaluation of its default "
-                                 f"policy ({default}); run `yoeo suite-evaluate {out_dir}`")
+                                 f"policy ({default}); run `yoeo suite-evaluate DIR` on {where}")
+        _check_comparable(members, dataset, algorithm, several_suites)
         chosen, payloads = min(candidates, key=lambda m: (m[0].seed, m[0].name))
         name = published_name(dataset) + ("-bc" if algorithm == "bc" else "")
         planned.append((dataset, algorithm, members, chosen, payloads, f"{org}/{name}"))
@@ -387,7 +422,7 @@ def publish_suite(
                 sources[record["seed"]] = label
             merged += records
         source_files = read_config(chosen.checkpoint_dir).get("files") or {}
-        block = _suite_block(members, chosen, source_files, slim, merged)
+        block = _suite_block(members, chosen, source_files, slim, merged, several_suites)
         prepared.append((dataset, algorithm, chosen, payloads, policy_id, block))
     published: list[PublishedPolicy] = []
     for dataset, algorithm, chosen, payloads, policy_id, block in prepared:
@@ -409,6 +444,35 @@ def publish_suite(
         published.append(PublishedPolicy(str(entry.id), chosen.name, algorithm, default, dataset, "published",
                                          seeds))
     return published
+
+
+def _check_comparable(members: Sequence[tuple[SuiteRun, dict[str, dict[str, Any]]]], dataset: str, algorithm: str,
+                      several_suites: bool) -> None:
+    """One record per training seed, all evaluated alike: the mean and spread over seeds are over distinct seeds
+    whose scores compare.
+
+    Raises:
+        SuiteEvalError: two runs of the dataset and algorithm with the same training seed, or evaluated with
+            different options (episodes, backend, episode seeds, episode limit).
+    """
+    def label(run: SuiteRun) -> str:
+        return f"{run.run_dir.parent.name}/{run.name}" if several_suites else run.name
+
+    by_seed: dict[int, SuiteRun] = {}
+    first: tuple[SuiteRun, Any] | None = None
+    for run, payloads in members:
+        if run.seed in by_seed:
+            raise SuiteEvalError(f"dataset {dataset!r} ({algorithm}): runs {label(by_seed[run.seed])!r} and "
+                                 f"{label(run)!r} both have training seed {run.seed}; a seed can be listed once "
+                                 "(choose one with --runs)")
+        by_seed[run.seed] = run
+        options = (next(iter(payloads.values())).get("suite_eval") or {}).get("options")
+        if first is None:
+            first = (run, options)
+        elif options != first[1]:
+            raise SuiteEvalError(f"dataset {dataset!r} ({algorithm}): run {label(first[0])!r} was evaluated with "
+                                 f"{first[1]} and run {label(run)!r} with {options}; seeds published together must "
+                                 "be evaluated alike (`yoeo suite-evaluate --force` with the same options)")
 
 
 def _same(entry: RegistryEntry, block: Mapping[str, Any]) -> bool:
