@@ -336,6 +336,21 @@ def _mean_score(out, run, kind):
     return read_eval(out / run / "eval" / f"{kind}.json")["summary"]["scores"]["d4rl"]["mean"]
 
 
+def _yoeo_scores(out):
+    """Seed 0's and seed 1's actor, then non-parametric scores."""
+    return tuple(_mean_score(out, run, kind) for kind in ("actor", "nonparametric") for run in RUNS[:2])
+
+
+def _published_revision(capsys, registry, revision):
+    """Check that ``yoeo suite-publish`` printed both ids as published at ``revision`` with seeds 0 and 1; the YOEO
+    revision's directory and its ``eval_results.json``."""
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()[1:]]
+    assert [(row[0], row[1], row[4]) for row in rows] == [(f"{BC_ID}@{revision}", "published", "(0,1)"),
+                                                          (f"{YOEO_ID}@{revision}", "published", "(0,1)")]
+    root = registry / "yoeo" / "hopper-medium-tiny-gen" / revision
+    return root, json.loads((root / "eval_results.json").read_text())
+
+
 def test_publish_merges_the_seeds_of_earlier_revisions(suite, data, tmp_path, capsys):
     """Seed 1 published earlier from another suite, trained on another generation of the data and evaluated with
     other episode seeds; seed 0 published now with it: both in eval_results and the card, mean and std over both,
@@ -361,15 +376,9 @@ def test_publish_merges_the_seeds_of_earlier_revisions(suite, data, tmp_path, ca
                                                                                               f"{YOEO_ID}@r1"]
     assert main(["suite-publish", str(out), "--registry", str(registry), "--runs", RUNS[0], RUNS[2],
                  "--merge-seeds-from", f"{YOEO_ID}@r1", f"{BC_ID}@r1"]) == 0
-    printed = [line.split() for line in capsys.readouterr().out.splitlines()[1:]]
-    assert [(line[0], line[1], line[4]) for line in printed] == [(f"{BC_ID}@r2", "published", "(0,1)"),
-                                                                 (f"{YOEO_ID}@r2", "published", "(0,1)")]
-
-    revision = registry / "yoeo" / "hopper-medium-tiny-gen" / "r2"
-    results = json.loads((revision / "eval_results.json").read_text())
+    revision, results = _published_revision(capsys, registry, "r2")
     assert results["policy"] == f"{RUNS[0]}/nonparametric", "this suite's lowest seed is published"
-    a0, a1 = _mean_score(out, RUNS[0], "actor"), _mean_score(out, RUNS[1], "actor")
-    n0, n1 = _mean_score(out, RUNS[0], "nonparametric"), _mean_score(out, RUNS[1], "nonparametric")
+    a0, a1, n0, n1 = _yoeo_scores(out)
     assert results["suite"]["seeds"] == [
         {"run": RUNS[0], "seed": 0, "actor": a0, "nonparametric": n0, "dataset_sha256": data.sha256()},
         {"run": RUNS[1], "seed": 1, "actor": a1, "nonparametric": n1, "from": f"{YOEO_ID}@r1",
@@ -504,14 +513,9 @@ def test_publish_takes_the_seeds_of_several_suites_as_one_revision(suite, data, 
             path.write_text(json.dumps(payload))
     registry = tmp_path / "registry"
     assert main(["suite-publish", str(second), str(first), "--registry", str(registry)]) == 0
-    printed = [line.split() for line in capsys.readouterr().out.splitlines()[1:]]
-    assert [(line[0], line[1], line[4]) for line in printed] == [(f"{BC_ID}@r1", "published", "(0,1)"),
-                                                                 (f"{YOEO_ID}@r1", "published", "(0,1)")]
-    revision = registry / "yoeo" / "hopper-medium-tiny-gen" / "r1"
-    results = json.loads((revision / "eval_results.json").read_text())
+    revision, results = _published_revision(capsys, registry, "r1")
     assert results["policy"] == f"{RUNS[0]}/nonparametric", "the lowest seed of both suites is published"
-    a0, a1 = _mean_score(out, RUNS[0], "actor"), _mean_score(out, RUNS[1], "actor")
-    n0, n1 = _mean_score(out, RUNS[0], "nonparametric"), _mean_score(out, RUNS[1], "nonparametric")
+    a0, a1, n0, n1 = _yoeo_scores(out)
     assert results["suite"]["seeds"] == [
         {"run": RUNS[0], "seed": 0, "actor": a0, "nonparametric": n0, "suite": "suite_a",
          "dataset_sha256": data.sha256()},
