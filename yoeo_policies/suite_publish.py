@@ -464,7 +464,7 @@ def _check_comparable(members: Sequence[tuple[SuiteRun, dict[str, dict[str, Any]
         if run.seed in by_seed:
             raise SuiteEvalError(f"dataset {dataset!r} ({algorithm}): runs {label(by_seed[run.seed])!r} and "
                                  f"{label(run)!r} both have training seed {run.seed}; a seed can be listed once "
-                                 "(choose one with --runs)")
+                                 f"(choose one with --runs{', or leave a suite out' if several_suites else ''})")
         by_seed[run.seed] = run
         options = (next(iter(payloads.values())).get("suite_eval") or {}).get("options")
         if first is None:
