@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from . import gemm_table
-from .config import COMPILE_OPTIONS_SET_BY_AUTOTUNE, YOEOConfig, check_inductor_options
+from .config import AUTOTUNE_INDUCTOR_OPTIONS, COMPILE_OPTIONS_SET_BY_AUTOTUNE, YOEOConfig, check_inductor_options
 from .data.nstep import NStepBatch, NStepSampler
 from .nn import (ActionValueEnsemble, DeterministicActor, QuantileValueEnsemble, kernels_and_biases,
                  set_weight_grad_splits)
@@ -152,10 +152,8 @@ class YOEOLearner(nn.Module):
             table_path = gemm_table.table_for_compile(next(self.parameters()).device, autotune)
             if table_path is not None:
                 options.update(gemm_table.table_compile_options(gemm_table.read_table(table_path)["entries"]))
-        elif autotune == "gemm":
-            options.update({"max_autotune_gemm": True})
-        elif autotune == "full":
-            options.update({"max_autotune": True, "max_autotune_gemm": True})
+        else:
+            options.update(AUTOTUNE_INDUCTOR_OPTIONS[autotune])
         options.update(extra)
         self.gemm_table = None
         if table_path is not None:

@@ -82,13 +82,18 @@ class NonParametricConfig:
     index: Literal["auto", "exact", "ivf", "hnsw"] = "auto"  # exact on CUDA, faiss IVF (approximate) on the CPU
 
 
-# Inductor config values that ``YOEOLearner.compile_losses(autotune)`` sets itself, so extra options may not
-COMPILE_OPTIONS_SET_BY_AUTOTUNE: dict[str, frozenset[str]] = {
-    "off": frozenset({"fallback_random"}),
-    "table": frozenset({"fallback_random", "max_autotune_gemm", "lookup_table.table"}),
-    "gemm": frozenset({"fallback_random", "max_autotune_gemm"}),
-    "full": frozenset({"fallback_random", "max_autotune", "max_autotune_gemm"}),
+#: The Inductor config values each autotune mode of ``compile_losses`` sets besides ``fallback_random``; "table"
+#: sets them only where this GPU has a gemm table, whose entries become ``lookup_table.table``.
+AUTOTUNE_INDUCTOR_OPTIONS: dict[str, dict[str, object]] = {
+    "off": {},
+    "table": {"max_autotune_gemm": True, "lookup_table.table": None},
+    "gemm": {"max_autotune_gemm": True},
+    "full": {"max_autotune": True, "max_autotune_gemm": True},
 }
+#: Per autotune mode, the names ``YOEOLearner.compile_losses(autotune)`` sets itself, which extra Inductor options
+#: may not set (:func:`check_inductor_options`).
+COMPILE_OPTIONS_SET_BY_AUTOTUNE: dict[str, frozenset[str]] = {
+    mode: frozenset({"fallback_random", *values}) for mode, values in AUTOTUNE_INDUCTOR_OPTIONS.items()}
 
 
 def check_inductor_options(options: Mapping[str, object], autotune: str | None = None,

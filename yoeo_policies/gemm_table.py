@@ -250,7 +250,9 @@ def install_table_choices() -> None:
 
 def table_compile_options(entries: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     """``torch.compile`` Inductor options that compile the matmuls in ``entries`` with their recorded kernels."""
-    return {"max_autotune_gemm": True, "lookup_table.table": entries}
+    from .config import AUTOTUNE_INDUCTOR_OPTIONS
+
+    return {**AUTOTUNE_INDUCTOR_OPTIONS["table"], "lookup_table.table": entries}
 
 
 def record_winner(entries: dict[str, list[dict[str, Any]]], best: dict[str, float],
