@@ -29,6 +29,7 @@ from typing import Any
 import torch
 
 from ._io import atomic_write_json
+from .config import AUTOTUNE_INDUCTOR_OPTIONS
 
 TABLE_FORMAT = "yoeo-gemm-table/1"
 TABLE_DIR = Path(__file__).with_name("gemm_tables")
@@ -250,8 +251,6 @@ def install_table_choices() -> None:
 
 def table_compile_options(entries: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     """``torch.compile`` Inductor options that compile the matmuls in ``entries`` with their recorded kernels."""
-    from .config import AUTOTUNE_INDUCTOR_OPTIONS
-
     return {**AUTOTUNE_INDUCTOR_OPTIONS["table"], "lookup_table.table": entries}
 
 
