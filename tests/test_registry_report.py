@@ -38,8 +38,8 @@ def test_rows_hold_the_published_seed_scores_steps_and_the_data_score(tmp_path: 
     assert hopper.nonparametric.values == tuple(pytest.approx(seed["nonparametric"]) for seed in yoeo)
     assert hopper.bc.values == tuple(pytest.approx(seed["bc"]) for seed in bc)
     assert hopper.bc.n == 3  # seed 0 merged from the revision before (yoeo suite-publish --merge-seeds-from)
-    assert hopper.actor.n == hopper.nonparametric.n == 2  # seeds 0 and 1, from two suites published together
-    assert [seed["suite"] for seed in yoeo] == ["suite_hopper1m", "suite_hopper1m_s1"]
+    assert hopper.actor.n == hopper.nonparametric.n == 3  # seeds 0, 1 and 2, from three suites published together
+    assert [seed["suite"] for seed in yoeo] == ["suite_hopper1m", "suite_hopper1m_s1", "suite_hopper1m_s2"]
     assert walker.bc.n == 0 and walker.actor.n == 1  # no BC revision was copied for walker2d-random
     assert hopper.steps == {"yoeo": [[1000000, 1000000]], "bc": [117400]}  # the published seed's checkpoint
     assert hopper.data_score == pytest.approx(20.0, abs=0.1) and "manifest" in hopper.data_score_source
