@@ -8,7 +8,9 @@ states: the fraction of the actor's action components at a bound (|a| >= 0.99), 
 regulariser's actor-proposed samples whose Q exceeds ``Y(s; tau_1)`` (where the regulariser acts), the actor's mean
 absolute pre-tanh output, the actor's min-ensemble Q minus the data action's, and Q at the data actions.
 ``--standardise on`` runs the same on observations standardised by the episodes' mean and std (a diagnostic: neither
-the paper nor the authors standardise). A CPU diagnostic, not a timing: it runs on 2 cores in a few minutes.
+the paper nor the authors standardise). ``--compile-losses on`` steps with the compiled losses
+(``YOEOLearner.compile_losses``, what training uses on CUDA) instead of the eager ones. A CPU diagnostic, not a timing:
+it runs on 2 cores in a few minutes.
 """
 
 from __future__ import annotations
@@ -37,7 +39,8 @@ def pre_tanh(learner: YOEOLearner, obs: torch.Tensor) -> torch.Tensor:
     return learner.actor.net(obs.unsqueeze(0)).squeeze(0)
 
 
-def onset(dataset, standardise: bool, value_steps: int, at: list[int], states: int, seed: int) -> list[dict]:
+def onset(dataset, standardise: bool, value_steps: int, at: list[int], states: int, seed: int,
+          compile_losses: bool = False) -> list[dict]:
     """The rows of one variant (see the module docstring)."""
     if standardise:
         stacked = np.concatenate([e.observations for e in dataset.episodes])
@@ -50,6 +53,8 @@ def onset(dataset, standardise: bool, value_steps: int, at: list[int], states: i
     sampler = NStepSampler(dataset, n=config.n_step, gamma=config.gamma)
     learner = YOEOLearner(dataset.obs_dim, dataset.act_dim, config)
     learner.make_optimizers()
+    if compile_losses:
+        learner.compile_losses()
     obs, actions = sampler.states[:states], sampler.actions[:states]
     for _ in range(value_steps):
         learner.value_step(sampler.sample(config.batch_size, config.value.ensemble_size))
@@ -82,6 +87,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--states", type=int, default=5000, help="dataset states the measures use")
     parser.add_argument("--standardise", nargs="+", default=["off", "on"], choices=["off", "on"])
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--compile-losses", choices=["off", "on"], default="off",
+                        help="step with the compiled losses (as training on CUDA does) instead of the eager ones")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.value_steps < 0 or args.states < 1 or min(args.at) < 1:
@@ -91,7 +98,8 @@ def main(argv: list[str] | None = None) -> None:
     dataset = normalise_actions(dataclasses.replace(dataset, episodes=dataset.episodes[:args.episodes]),
                                 np.asarray(action_space.low, np.float64), np.asarray(action_space.high, np.float64))
     rows = [row for choice in args.standardise
-            for row in onset(dataset, choice == "on", args.value_steps, sorted(set(args.at)), args.states, args.seed)]
+            for row in onset(dataset, choice == "on", args.value_steps, sorted(set(args.at)), args.states, args.seed,
+                            args.compile_losses == "on")]
     header = ["observations", "stage-2 step", "actor saturated", "data saturated", "Q > Y(tau_1) at actor samples",
               "mean |pre-tanh|", "min-Q actor - data", "Q at data"]
     body = [[r["observations"], str(r["step"]), f"{r['saturated']:.3f}", f"{r['data_saturated']:.3f}",
