@@ -1,4 +1,5 @@
-"""The actor-saturation onset diagnostic runs end to end and reports consistent fractions."""
+"""The actor-saturation diagnostics (its onset in a short run, and a trained run's snapshots) run end to end and
+report consistent fractions."""
 
 from __future__ import annotations
 
@@ -7,6 +8,10 @@ from pathlib import Path
 
 import pytest
 from bench_support import load_bench_script
+from test_train_resume import tiny_yoeo
+
+from yoeo_policies import train
+from yoeo_policies.cli import _load_dataset
 
 
 def test_rows_per_variant_and_step_with_fractions_in_range(tmp_path: Path, capsys) -> None:
@@ -46,3 +51,34 @@ def test_compiled_losses_give_the_eager_rows(tmp_path: Path, monkeypatch) -> Non
         assert fused["step"] == eager["step"]
         for key in ("saturated", "violation_tau1", "mean_abs_pre_tanh", "min_q_actor_minus_data", "data_q"):
             assert fused[key] == pytest.approx(eager[key], rel=1e-3, abs=1e-4), key
+
+
+def test_snapshot_rows_measure_each_checkpoint_of_a_run(tmp_path: Path, capsys) -> None:
+    """One row per snapshot then the final checkpoint; a snapshot's row is that of the same run stopped there."""
+    spec = "synthetic:hopper:1500"
+    dataset = _load_dataset(spec, download=False)
+    train(dataset, tiny_yoeo(8, snapshot_interval=3), out_dir=tmp_path / "long", device="cpu", progress=False)
+    stopped = tiny_yoeo(8)
+    stopped.action_value.steps = 3
+    train(dataset, stopped, out_dir=tmp_path / "short", device="cpu", progress=False)
+
+    script = load_bench_script("actor_saturation_snapshots")
+    args = ["--dataset", spec, "--episodes", "20", "--states", "300"]
+    script.main([str(tmp_path / "long"), *args, "--json", str(tmp_path / "long.json")])
+    script.main([str(tmp_path / "short"), *args, "--json", str(tmp_path / "short.json")])
+    rows = json.loads((tmp_path / "long.json").read_text())["rows"]
+    assert [(r["checkpoint"], r["stage2_step"]) for r in rows] == [("stage2-00000003", 3), ("stage2-00000006", 6),
+                                                                  ("checkpoint", 8)]
+    assert len({round(r["data_saturated_fraction"], 6) for r in rows}) == 1
+    assert all(r["states"] == 300 and 0.0 <= r["saturated_fraction"] <= 1.0 for r in rows)
+    at_three = json.loads((tmp_path / "short.json").read_text())["rows"][-1]
+    for key in ("saturated_fraction", "mean_abs_action_minus_data", "mean_min_q_actor_minus_data"):
+        assert rows[0][key] == pytest.approx(at_three[key], rel=1e-2, abs=1e-3), key  # float16 against float32
+    assert rows[1]["mean_abs_action_minus_data"] != pytest.approx(rows[0]["mean_abs_action_minus_data"], abs=1e-6)
+    assert "stage2-00000006" in capsys.readouterr().out
+
+
+def test_snapshot_rows_refuse_a_run_without_a_final_checkpoint(tmp_path: Path) -> None:
+    script = load_bench_script("actor_saturation_snapshots")
+    with pytest.raises(SystemExit, match="no final checkpoint"):
+        script.main([str(tmp_path), "--dataset", "synthetic:hopper:1500"])
