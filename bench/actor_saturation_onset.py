@@ -31,6 +31,7 @@ from yoeo_policies.cli import _load_dataset, dataset_spaces  # noqa: E402
 from yoeo_policies.config import YOEOConfig  # noqa: E402
 from yoeo_policies.data.nstep import NStepSampler  # noqa: E402
 from yoeo_policies.diagnostics import actor_diagnostics  # noqa: E402
+from yoeo_policies.text_table import text_table  # noqa: E402
 from yoeo_policies.trainer import normalise_actions  # noqa: E402
 
 
@@ -105,11 +106,7 @@ def main(argv: list[str] | None = None) -> None:
     body = [[r["observations"], str(r["step"]), f"{r['saturated']:.3f}", f"{r['data_saturated']:.3f}",
              f"{r['violation_tau1']:.3f}", f"{r['mean_abs_pre_tanh']:.2f}", f"{r['min_q_actor_minus_data']:.1f}",
              f"{r['data_q']:.1f}"] for r in rows]
-    widths = [max(len(x) for x in col) for col in zip(header, *body)]
-    print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
-    print("  ".join("-" * w for w in widths))
-    for line in body:
-        print("  ".join(c.ljust(w) for c, w in zip(line, widths)))
+    print("\n".join(text_table(header, body)))
     for choice in args.standardise:
         levels = next(r["y_levels"] for r in rows if r["observations"] == ("standardised" if choice == "on" else "raw"))
         print(f"{'standardised' if choice == 'on' else 'raw'}: mean Y(s; 0.5 / tau_1 / tau_2) over the states after "

@@ -28,6 +28,7 @@ from yoeo_policies.checkpoint import load_checkpoint  # noqa: E402
 from yoeo_policies.cli import _load_dataset, dataset_spaces  # noqa: E402
 from yoeo_policies.data.nstep import NStepSampler  # noqa: E402
 from yoeo_policies.diagnostics import actor_diagnostics  # noqa: E402
+from yoeo_policies.text_table import text_table  # noqa: E402
 from yoeo_policies.trainer import SNAPSHOT_DIR, normalise_actions  # noqa: E402
 
 FLOAT16_COPY = "checkpoint-float16"
@@ -78,11 +79,7 @@ def main(argv: list[str] | None = None) -> None:
     body = [[r["checkpoint"], str(r["stage2_step"]), f"{r['saturated_fraction']:.3f}",
              f"{r['data_saturated_fraction']:.3f}", f"{r['mean_abs_action_minus_data']:.3f}",
              f"{r['mean_min_q_actor_minus_data']:.2f}"] for r in rows]
-    widths = [max(len(x) for x in col) for col in zip(header, *body)]
-    print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
-    print("  ".join("-" * w for w in widths))
-    for line in body:
-        print("  ".join(c.ljust(w) for c, w in zip(line, widths)))
+    print("\n".join(text_table(header, body)))
     print(f"on the first {rows[0]['states']} states of the first {args.episodes} episodes of {args.dataset}")
     if args.json is not None:
         args.json.write_text(json.dumps({"rows": rows, "args": {k: str(v) for k, v in vars(args).items()}},
