@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from yoeo_policies.checkpoint import load_checkpoint  # noqa: E402
 from yoeo_policies.cli import _load_dataset, dataset_spaces  # noqa: E402
+from yoeo_policies.config import YOEOConfig  # noqa: E402
 from yoeo_policies.data.nstep import NStepSampler  # noqa: E402
 from yoeo_policies.diagnostics import actor_diagnostics  # noqa: E402
 from yoeo_policies.text_table import text_table  # noqa: E402
@@ -48,12 +49,11 @@ def saturation_rows(run_dir: Path, obs: torch.Tensor, actions: torch.Tensor) -> 
     """One row per checkpoint of :func:`checkpoints_of` (``actions`` normalised to [-1, 1])."""
     rows = []
     for directory in checkpoints_of(run_dir):
-        learner, _ = load_checkpoint(directory)
+        learner, metadata = load_checkpoint(directory)
         learner = learner.float()
-        training = json.loads((directory / "config.json").read_text()).get("training", {})
         with torch.no_grad():
             measures = actor_diagnostics(learner.actor, learner.q, obs, actions)
-        rows.append({"checkpoint": directory.name, "stage2_step": training.get("stage2_steps"), **measures})
+        rows.append({"checkpoint": directory.name, "stage2_step": metadata.training.get("stage2_steps"), **measures})
     return rows
 
 
@@ -72,7 +72,8 @@ def main(argv: list[str] | None = None) -> None:
     _, action_space = dataset_spaces(dataset)
     dataset = normalise_actions(dataclasses.replace(dataset, episodes=dataset.episodes[:args.episodes]),
                                 np.asarray(action_space.low, np.float64), np.asarray(action_space.high, np.float64))
-    sampler = NStepSampler(dataset, n=10, gamma=0.99)
+    defaults = YOEOConfig()
+    sampler = NStepSampler(dataset, n=defaults.n_step, gamma=defaults.gamma)
     rows = saturation_rows(args.run, sampler.states[:args.states], sampler.actions[:args.states])
     header = ["checkpoint", "stage-2 step", "actor saturated", "data saturated", "mean |a - data|",
               "min-Q actor - data"]
