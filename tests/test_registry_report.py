@@ -48,6 +48,19 @@ def test_rows_hold_the_published_seed_scores_steps_and_the_data_score(tmp_path: 
     assert "| `yoeo-gen/hopper/medium-v0` | hopper-medium | 1M+1M / 117.4k |" in report.markdown()
 
 
+def test_halfcheetah_medium_ships_three_seeds_at_1m_from_two_suites(tmp_path: Path) -> None:
+    """Seed 0 trained alone, seeds 1 and 2 in one suite (the ablation run beside them left out by --runs)."""
+    root = copy_policies(tmp_path, "halfcheetah-medium-gen", "halfcheetah-medium-gen-bc")
+    (row,) = build_registry_report(root).rows
+    seeds = published_seeds("halfcheetah-medium-gen")
+    assert [(seed["suite"], seed["run"]) for seed in seeds] == [
+        ("suite_hc1m", "halfcheetah-medium-yoeo-s0"), ("suite_hc_pair", "halfcheetah-medium-yoeo-s1"),
+        ("suite_hc_pair", "halfcheetah-medium-yoeo-s2")]
+    assert row.actor.values == tuple(pytest.approx(seed["actor"]) for seed in seeds)
+    assert row.steps["yoeo"] == [[1000000, 1000000]]
+    assert min(row.actor.values) > max(row.bc.values)  # every seed's actor above every BC seed
+
+
 def test_revisions_without_per_seed_scores_are_left_out_and_named(tmp_path: Path) -> None:
     root = copy_policies(tmp_path, "hopper-medium-gen", "hopper-random-gen")
     policy = root / "yoeo" / "hopper-random-gen"

@@ -18,7 +18,7 @@ from yoeo_policies.data.synthetic import collect_hopper_dataset, contextual_band
 from yoeo_policies.policies import ActorPolicy
 from yoeo_policies.suite import SuitePlan, SuiteRunSpec, train_suite
 from yoeo_policies.suite_curve import Curve, CurvePoint, build_curves
-from yoeo_policies.suite_eval import evaluate_suite, read_eval
+from yoeo_policies.suite_eval import SuiteEvalError, evaluate_suite, read_eval
 from yoeo_policies.trainer import snapshot_path
 
 from test_train_resume import tiny_bc, tiny_yoeo
@@ -163,6 +163,20 @@ def test_learning_curves_from_snapshots_and_final_checkpoints(suite, tmp_path, c
     written = json.loads(json_path.read_text())
     assert len(written["curves"]) == 3 and written["curves"][0]["points"]
     assert png_path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_curves_of_named_runs_only(suite, capsys):
+    """``--runs`` keeps the named runs' curves (an ablation run left out of a dataset's seeds) and refuses a name
+    that no suite has, listing the runs there are."""
+    out, _ = suite
+    kept = build_curves(out, runs=["hopper-yoeo-s0"])
+    assert sorted((c.run, c.kind) for c in kept.curves) == [("hopper-yoeo-s0", "actor"),
+                                                             ("hopper-yoeo-s0", "nonparametric")]
+    assert main(["suite-curve", str(out), "--runs", "hopper-bc-s0"]) == 0
+    printed = capsys.readouterr().out
+    assert "hopper-bc-s0 bc" in printed and "hopper-yoeo-s0" not in printed
+    with pytest.raises(SuiteEvalError, match=r"unknown suite run\(s\) 'hopper-yoeo-s7'.*hopper-bc-s0, hopper-yoeo-s0"):
+        build_curves(out, runs=["hopper-yoeo-s7"])
 
 
 def _curve_dict(suite, run, kind, dataset, seed, points, algorithm="yoeo"):

@@ -70,6 +70,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--include-json", nargs="+", default=[], metavar="FILE",
                    help="also the curves of earlier --out-json files (seeds trained in other suites); a curve of the "
                         "same suite, run and policy appears once, the suites' own first")
+    p.add_argument("--runs", nargs="+", default=None, metavar="NAME",
+                   help="only the suites' runs of these names (e.g. to leave an ablation run out of the seeds)")
     p.set_defaults(func=cmd_suite_curve)
 
     p = subparsers.add_parser(
@@ -131,7 +133,7 @@ def cmd_suite_report(args: argparse.Namespace) -> int:
 def cmd_suite_curve(args: argparse.Namespace) -> int:
     from .suite_curve import build_curves, write_curves
 
-    curves = build_curves(args.out, storage_dtype=args.storage_dtype, include_json=args.include_json)
+    curves = build_curves(args.out, storage_dtype=args.storage_dtype, include_json=args.include_json, runs=args.runs)
     print(curves.table())
     for path in write_curves(curves, args.out_json, args.out_png):
         print(f"wrote {path}", file=sys.stderr)

@@ -30,7 +30,8 @@ from typing import Any, Sequence
 
 from ._io import atomic_write_text, write_figure_png
 from .checkpoint import CheckpointError, read_config
-from .suite_eval import DATASET_FILE, SuiteEvalError, SuiteRun, read_eval, read_suite, snapshots_of, suite_dirs
+from .suite_eval import (DATASET_FILE, SuiteEvalError, SuiteRun, read_eval, read_suite, runs_named, snapshots_of,
+                         suite_dirs)
 from .suite_report import SeedStat
 
 CURVE_FORMAT = "yoeo-suite-curve"
@@ -324,7 +325,8 @@ def read_curves(path: str | os.PathLike[str]) -> SuiteCurves:
 
 def build_curves(out_dirs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
                  storage_dtype: str = "float32",
-                 include_json: Sequence[str | os.PathLike[str]] = ()) -> SuiteCurves:
+                 include_json: Sequence[str | os.PathLike[str]] = (),
+                 runs: Sequence[str] | None = None) -> SuiteCurves:
     """The learning curves of the finished runs of one or more suite directories.
 
     Each curve holds the run's evaluated snapshots and its final checkpoint (``storage_dtype`` picks the final
@@ -332,16 +334,21 @@ def build_curves(out_dirs: str | os.PathLike[str] | Sequence[str | os.PathLike[s
     compared only when evaluated alike: a point whose episodes, seed or backend differ from the final one's is
     left out and noted. ``include_json``: curve files of earlier ``--out-json`` (:func:`read_curves`) whose curves
     are added after the suites'; a curve of a suite, run and policy already here is left out (the suites' own
-    first, then the files' in order), and the files' notes are kept, prefixed with the file's name.
+    first, then the files' in order), and the files' notes are kept, prefixed with the file's name. ``runs``: only
+    the suites' runs of these names (e.g. to leave an ablation run out of a dataset's seeds); the files' curves
+    are all kept.
 
     Raises:
-        SuiteEvalError: a directory that is not a suite; a curve file that is not one (:func:`read_curves`).
+        SuiteEvalError: a directory that is not a suite; a curve file that is not one (:func:`read_curves`); a run
+            name that none of the suites has.
     """
     included = [(Path(path).name, read_curves(path)) for path in include_json]  # refused before any suite is read
     curves: list[Curve] = []
     notes: list[str] = []
-    for out in suite_dirs(out_dirs):
-        for run in read_suite(out, storage_dtype):
+    suites = [(out, read_suite(out, storage_dtype)) for out in suite_dirs(out_dirs)]
+    kept = runs_named([run for _, suite in suites for run in suite], runs)
+    for out, suite in suites:
+        for run in (run for run in suite if run in kept):
             if not run.finished:
                 notes.append(f"{out.name}/{run.name}: not finished, left out")
                 continue

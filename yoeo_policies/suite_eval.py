@@ -250,6 +250,22 @@ def select_runs(runs: Sequence[SuiteRun], names: Sequence[str] | None) -> tuple[
     return chosen, notes
 
 
+def runs_named(runs: Sequence[SuiteRun], names: Sequence[str] | None) -> list[SuiteRun]:
+    """The runs among ``runs`` (of one or more suites) whose names are in ``names``; all of them without ``names``.
+
+    Raises:
+        SuiteEvalError: a name that no run has (the message lists the runs' names).
+    """
+    if not names:
+        return list(runs)
+    known = {r.name for r in runs}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise SuiteEvalError(f"unknown suite run(s) {', '.join(map(repr, unknown))}; the suite has: "
+                             f"{', '.join(sorted(known)) or '(none)'}")
+    return [r for r in runs if r.name in set(names)]
+
+
 def _unfinished(run: SuiteRun) -> str:
     return (f"run {run.name!r}: no checkpoint at {run.checkpoint_dir} (suite status {run.status!r}); finish its "
             "training first with `yoeo train-suite ... --resume`")
@@ -711,4 +727,4 @@ def _write_dataset_info(run: SuiteRun, config: Mapping[str, Any], dataset_for: C
 
 __all__ = ["DATASET_FILE", "EVAL_DIR", "SNAPSHOT_EVAL_DIR", "EvalOptions", "PolicyOutcome", "SUITE_POLICY_KINDS", "SuiteEvalError",
            "SuiteEvalResult", "SuiteRun", "dataset_score", "evaluate_suite", "is_current", "read_eval",
-           "read_suite", "select_runs", "snapshots_of", "suite_dirs"]
+           "read_suite", "runs_named", "select_runs", "snapshots_of", "suite_dirs"]

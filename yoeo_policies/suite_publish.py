@@ -43,7 +43,7 @@ from pathlib import PurePath
 from typing import Any, Mapping, Sequence
 
 from .registry import PolicyId, PolicyNotFoundError, Registry, RegistryEntry, parse_policy_id
-from .suite_eval import SUITE_POLICY_KINDS, SuiteEvalError, SuiteRun, read_eval, read_suite, suite_dirs
+from .suite_eval import SUITE_POLICY_KINDS, SuiteEvalError, SuiteRun, read_eval, read_suite, runs_named, suite_dirs
 from .suite_report import PAPER_TABLE1, SeedStat, d4rl_name, published_name
 
 #: The policy ``load_policy(id)`` gives for each algorithm's published id.
@@ -378,14 +378,7 @@ def publish_suite(
     several_suites = len(dirs) > 1
     all_runs = [run for d in dirs for run in read_suite(d, storage_dtype)]
     where = " ".join(map(str, dirs))
-    if runs:
-        known = {r.name for r in all_runs}
-        unknown = [n for n in runs if n not in known]
-        if unknown:
-            raise SuiteEvalError(f"unknown suite run(s) {', '.join(map(repr, unknown))}; the suite has: "
-                                 f"{', '.join(sorted(known)) or '(none)'}")
-        all_runs = [r for r in all_runs if r.name in set(runs)]
-    groups = _group(all_runs)
+    groups = _group(runs_named(all_runs, runs))
     if not groups:
         of_copy, flag = ("", "") if storage_dtype == "float32" else (f" of its {storage_dtype} copy",
                                                                       f" --storage-dtype {storage_dtype}")
