@@ -106,6 +106,23 @@ def test_a_stopped_and_resumed_yoeo_run_ends_bit_for_bit_as_an_uninterrupted_one
     assert marker["status"] == "finished" and not (out / "resume" / "tensors.safetensors").exists()
 
 
+def test_stage_2_resumed_with_compiled_losses_continues_the_eager_run(bandit, straight_yoeo, tmp_path):
+    """How the steps run may change on resume (eager stage 1, compiled stage 2 from the same resume point): the run
+    ends where the uninterrupted eager run does, to float rounding, and its train_config.json says how it ran."""
+    _, straight = straight_yoeo
+    out = tmp_path / "run"
+    _yoeo(bandit, out, tiny_yoeo(compile_losses=False), stop_after_steps=STEPS)  # stage 1 done, stage 2 not begun
+    assert json.loads((out / "train_config.json").read_text())["compiled_losses"] is False
+    final = _yoeo(bandit, out, tiny_yoeo(compile_losses=True, capture="none"), resume=True)
+    assert final.finished and final.steps == {"stage1": STEPS, "stage2": STEPS}
+    recorded = json.loads((out / "train_config.json").read_text())
+    assert recorded["compiled_losses"] is True and recorded["yoeo"]["compile_losses"] is True
+    ours, theirs = final.learner.state_dict(), straight.learner.state_dict()
+    assert ours.keys() == theirs.keys()
+    for key in ours:
+        torch.testing.assert_close(ours[key], theirs[key], rtol=1e-4, atol=1e-5, msg=key)
+
+
 def test_a_time_limit_of_zero_stops_before_the_first_step_and_periodic_resume_points_change_nothing(
         bandit, straight_yoeo, tmp_path):
     _, straight = straight_yoeo
@@ -192,7 +209,8 @@ def test_resuming_with_another_dataset_or_configuration_is_refused_naming_the_fi
     changed = tiny_yoeo()
     changed.action_value.regularizer_weight = 0.5
     with pytest.raises(ResumeMismatchError, match=r"'action_value.regularizer_weight' is 0.5, the run started with "
-                                                  r"0.1.*only value.steps, action_value.steps, snapshot_interval, compile_autotune may change"):
+                                                  r"0.1.*only value.steps, action_value.steps, snapshot_interval, compile_autotune, "
+                                                  r"compile_losses, capture may change"):
         _yoeo(bandit, out, changed, resume=True)
     with pytest.raises(ResumeMismatchError, match=r"stage1 finished after 12 steps, so value.steps stays 12"):
         _yoeo(bandit, out, tiny_yoeo(steps=20), resume=True)

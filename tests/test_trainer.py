@@ -154,6 +154,22 @@ def test_the_trainer_compiles_the_losses_with_the_configured_autotuning(monkeypa
     assert YOEOConfig().compile_autotune == "table"  # the shipped gemm table where one fits the GPU
 
 
+def test_train_options_choose_how_the_steps_run(tmp_path):
+    from yoeo_policies.cli import _check_train_options, _config_from_args, build_parser
+
+    def parsed(*options: str, algorithm: str = "yoeo"):
+        return build_parser().parse_args(["train", "--algorithm", algorithm, "--dataset", "synthetic:hopper",
+                                          "--out", str(tmp_path / "x"), *options])
+
+    assert _config_from_args(parsed(), "synthetic:hopper").compile_losses == "auto"
+    off = _config_from_args(parsed("--compile-losses", "off", "--capture", "none"), "synthetic:hopper")
+    assert off.compile_losses is False and off.capture == "none"
+    on = _config_from_args(parsed("--compile-losses", "on", "--capture", "cuda-graph"), "synthetic:hopper")
+    assert on.compile_losses is True and on.capture == "cuda-graph"
+    with pytest.raises(ValueError, match="--compile-losses, --capture apply only to --algorithm yoeo"):
+        _check_train_options(parsed("--compile-losses", "on", "--capture", "none", algorithm="bc"))
+
+
 def test_the_run_records_the_gemm_table_it_compiles_with(monkeypatch, tmp_path):
     from yoeo_policies import gemm_table
     from yoeo_policies.algorithm import YOEOLearner

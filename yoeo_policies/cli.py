@@ -98,7 +98,10 @@ def _env_spaces(env_id: str | None, env_kwargs: dict | None = None):
 #: gym.make kwargs that change an env's observation or action space (recorded by our kitchen datasets).
 _SPACE_KWARGS = ("tasks_to_complete",)
 
-_YOEO_ONLY = ("value_steps", "q_steps", "regularizer_weight", "compile_autotune")
+_YOEO_ONLY = ("value_steps", "q_steps", "regularizer_weight", "compile_autotune", "compile_losses", "capture")
+
+#: ``--compile-losses`` choices -> ``YOEOConfig.compile_losses``.
+_COMPILE_LOSSES = {"auto": "auto", "on": True, "off": False}
 
 
 def _check_train_options(args: argparse.Namespace) -> None:
@@ -163,6 +166,10 @@ def _config_from_args(args: argparse.Namespace, dataset_id: str) -> YOEOConfig:
         config.snapshot_interval = args.snapshot_interval
     if args.compile_autotune is not None:
         config.compile_autotune = args.compile_autotune
+    if args.compile_losses is not None:
+        config.compile_losses = _COMPILE_LOSSES[args.compile_losses]
+    if args.capture is not None:
+        config.capture = args.capture
     config.validate()
     return config
 
@@ -379,13 +386,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "GPU architecture, Triton matmuls with fused epilogues, no benchmarking; BLAS where it has "
                         "none); gemm: Inductor's autotuning (minutes of compilation); full: every kernel tuned; "
                         "off: BLAS only")
+    p.add_argument("--compile-losses", default=None, choices=list(_COMPILE_LOSSES),
+                   help="yoeo: torch.compile the losses and optimiser steps (default auto: on CUDA, and on the CPU "
+                        "for stages of 20k steps or more where a C++ compiler is found); off: the eager steps")
+    p.add_argument("--capture", default=None, choices=["auto", "cuda-graph", "none"],
+                   help="yoeo: replay each training step from a CUDA graph (default auto: on CUDA); none: launch "
+                        "its kernels one by one")
     p.add_argument("--download", action="store_true", help="allow downloading a Minari dataset")
     p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                    help="stop after this many seconds of this call, write the resume point DIR/resume/ and print "
                         "the command that continues the run")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its resume point (same dataset and configuration; only "
-                        "the steps options may change)")
+                        "the steps, --snapshot-interval and how the steps run (--compile-autotune, "
+                        "--compile-losses, --capture) may change)")
     p.add_argument("--overwrite", action="store_true", help="discard an unfinished run in --out and start again")
     p.add_argument("--checkpoint-interval", type=float, default=None, metavar="SECONDS",
                    help="seconds between resume points (default 120)")

@@ -44,8 +44,10 @@ STOP_STEP_LIMIT = "step_limit"  # stop_after_steps reached: resume point written
 DEFAULT_CHECKPOINT_INTERVAL_S = 120.0
 
 #: Config fields a resumed YOEO run may change (every other field must match the resume point's). A stage's
-#: steps may be raised, or lowered to no fewer than the steps it has done; a finished stage's steps stay.
-RESUMABLE_OVERRIDES = ("value.steps", "action_value.steps", "snapshot_interval", "compile_autotune")
+#: steps may be raised, or lowered to no fewer than the steps it has done; a finished stage's steps stay. The
+#: others choose how the steps run, not what they compute: the compiled or eager losses, CUDA graphs or none.
+RESUMABLE_OVERRIDES = ("value.steps", "action_value.steps", "snapshot_interval", "compile_autotune",
+                       "compile_losses", "capture")
 
 SNAPSHOT_DIR = "snapshots"
 #: Snapshots are what a shipped revision is: the policies' networks in half precision.
