@@ -50,7 +50,7 @@ from .checkpoint import (
     stored_tensors,
     write_checkpoint,
 )
-from .config import ActorConfig, _from_dict, is_count
+from .config import CAPTURE_MODES, ActorConfig, _from_dict, is_count
 from .data.episodes import EpisodeDataset
 from .nn import DeterministicActor
 from .resume import resume_path
@@ -102,7 +102,7 @@ class BCConfig:
             (self.steps >= 0, "steps must be >= 0"),
             (self.observation_std_eps > 0 or not self.normalize_observations,
              "observation_std_eps must be > 0 when normalize_observations is on (constant features have std 0)"),
-            (self.capture in ("auto", "cuda-graph", "none"), "capture must be auto, cuda-graph or none"),
+            (self.capture in CAPTURE_MODES, "capture must be auto, cuda-graph or none"),
             (self.log_interval >= 1, "log_interval must be >= 1"),
             (is_count(self.snapshot_interval), "snapshot_interval must be an integer >= 0 (0: no snapshots)"),
         ]

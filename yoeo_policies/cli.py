@@ -13,7 +13,7 @@ from typing import Any, Sequence
 
 from .bc import BCConfig
 from .checkpoint import CheckpointError
-from .config import YOEOConfig
+from .config import CAPTURE_MODES, YOEOConfig
 
 #: Modules that contribute sub-commands; each defines ``add_commands(subparsers) -> None``.
 _COMMAND_MODULES: tuple[str, ...] = ("yoeo_policies.cli_registry", "yoeo_policies.cli_service",
@@ -389,7 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile-losses", default=None, choices=list(_COMPILE_LOSSES),
                    help="yoeo: torch.compile the losses and optimiser steps (default auto: on CUDA, and on the CPU "
                         "for stages of 20k steps or more where a C++ compiler is found); off: the eager steps")
-    p.add_argument("--capture", default=None, choices=["auto", "cuda-graph", "none"],
+    p.add_argument("--capture", default=None, choices=list(CAPTURE_MODES),
                    help="yoeo: replay each training step from a CUDA graph (default auto: on CUDA); none: launch "
                         "its kernels one by one")
     p.add_argument("--download", action="store_true", help="allow downloading a Minari dataset")

@@ -13,6 +13,11 @@ CPU_COMPILE_MIN_STEPS = 20_000
 :meth:`YOEOConfig.compiles_losses_on`)."""
 
 
+CAPTURE_MODES = ("auto", "cuda-graph", "none")
+"""``capture`` of a training config: replay each step from a CUDA graph on CUDA (``"auto"``), always (``"cuda-graph"``,
+CUDA only) or never (``"none"``)."""
+
+
 CUDA_WEIGHT_GRAD_SPLITS = 3
 """``weight_grad_splits="auto"`` on CUDA (:meth:`YOEOConfig.weight_grad_splits_on`). On an H100, with the shipped gemm
 table and compiled stage-2 gathers, 3 made a captured step 0.277-0.281 ms in stage 1 (against 0.290-0.294 unsplit)
@@ -186,7 +191,7 @@ class YOEOConfig:
             (self.nonparametric.num_neighbours >= 1, "nonparametric.num_neighbours must be >= 1"),
             (self.nonparametric.index in ("auto", "exact", "ivf", "hnsw"),
              "nonparametric.index must be auto, exact, ivf or hnsw"),
-            (self.capture in ("auto", "cuda-graph", "none"), "capture must be auto, cuda-graph or none"),
+            (self.capture in CAPTURE_MODES, "capture must be auto, cuda-graph or none"),
             (self.compile_losses in ("auto", True, False), "compile_losses must be 'auto', true or false"),
             (self.compile_autotune in ("off", "table", "gemm", "full"),
              "compile_autotune must be 'off', 'table', 'gemm' or 'full'"),
