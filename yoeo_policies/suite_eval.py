@@ -234,12 +234,8 @@ def select_runs(runs: Sequence[SuiteRun], names: Sequence[str] | None) -> tuple[
     Raises:
         SuiteEvalError: an unknown name (the message lists the suite's runs) or a named run without a checkpoint.
     """
-    by_name = {r.name: r for r in runs}
     if names:
-        unknown = [n for n in names if n not in by_name]
-        if unknown:
-            raise SuiteEvalError(f"unknown suite run(s) {', '.join(map(repr, unknown))}; the suite has: "
-                                 f"{', '.join(by_name) or '(none)'}")
+        by_name = {r.name: r for r in runs_named(runs, names)}
         chosen = [by_name[n] for n in dict.fromkeys(names)]
         for run in chosen:
             if not run.finished:
