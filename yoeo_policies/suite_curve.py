@@ -346,9 +346,9 @@ def build_curves(out_dirs: str | os.PathLike[str] | Sequence[str | os.PathLike[s
     curves: list[Curve] = []
     notes: list[str] = []
     suites = [(out, read_suite(out, storage_dtype)) for out in suite_dirs(out_dirs)]
-    kept = runs_named([run for _, suite in suites for run in suite], runs)
+    kept = {run.name for run in runs_named([run for _, suite in suites for run in suite], runs)}
     for out, suite in suites:
-        for run in (run for run in suite if run in kept):
+        for run in (run for run in suite if run.name in kept):
             if not run.finished:
                 notes.append(f"{out.name}/{run.name}: not finished, left out")
                 continue

@@ -259,7 +259,8 @@ def runs_named(runs: Sequence[SuiteRun], names: Sequence[str] | None) -> list[Su
     if unknown:
         raise SuiteEvalError(f"unknown suite run(s) {', '.join(map(repr, unknown))}; the suite has: "
                              f"{', '.join(sorted(known)) or '(none)'}")
-    return [r for r in runs if r.name in set(names)]
+    wanted = set(names)
+    return [r for r in runs if r.name in wanted]
 
 
 def _unfinished(run: SuiteRun) -> str:
