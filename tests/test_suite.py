@@ -5,6 +5,7 @@ run from the command line."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -170,6 +171,9 @@ def test_cli_trains_a_suite_from_packs_and_resumes(bandit, tmp_path, capsys):
     assert "time_limit" in printed and "--resume" in printed
     assert main(["train-suite", str(plan), "--out", str(out), "--device", "cpu", "--resume", "--no-progress",
                  "--q-steps", str(YOEO_STEPS + 2)]) == 0
+    printed = capsys.readouterr().out
+    assert re.search(rf"y0 .*complete +stage1 {YOEO_STEPS}/{YOEO_STEPS} \(\d+\.\d s\), stage2 {YOEO_STEPS + 2}/", printed), \
+        "each stage that ran prints its wall time"
     status = json.loads((out / "suite.json").read_text())
     assert status["finished"] and status["runs"][0]["steps"]["stage2"] == YOEO_STEPS + 2
     assert (out / "y0" / "checkpoint" / "config.json").is_file() and (out / "b0" / "checkpoint").is_dir()
@@ -236,3 +240,27 @@ def test_cli_finish_by_ends_the_suite_and_says_so(bandit, tmp_path, capsys):
                  "--no-progress"]) == 0
     assert "bc 5/5 (ended early by --finish-by)" in capsys.readouterr().out
     assert json.loads((out / "suite.json").read_text())["finished"]
+
+
+def test_each_stage_reports_its_wall_clock_span_beside_the_other_runs(bandit, tmp_path):
+    """Runs taking turns: a stage's wall-clock span covers the other runs' turns in between, so it exceeds the
+    time of the run's own turns (its timings), and no span is longer than the call."""
+    result, _ = _suite(_plan(chunk_steps=2), tmp_path / "suite", bandit)
+    status = json.loads((tmp_path / "suite" / "suite.json").read_text())
+    for run, recorded in zip(result.runs, status["runs"]):
+        assert recorded["wall_seconds"] == pytest.approx(run.wall_seconds)
+        assert set(run.wall_seconds) == set(run.seconds), run.name
+        for stage, own in run.seconds.items():
+            assert own < run.wall_seconds[stage] <= result.wall_seconds, (run.name, stage)
+    first = result.runs[0]
+    assert first.wall_seconds["stage1_seconds"] + first.wall_seconds["stage2_seconds"] <= result.wall_seconds
+
+
+def test_a_resumed_suite_reports_spans_of_this_call_only(bandit, tmp_path):
+    out = tmp_path / "suite"
+    first_call, _ = _suite(_plan(), out, bandit, stop_after_steps=28)  # three turns of 4 steps each, then 4 more
+    assert [r.steps for r in first_call.runs[:2]] == [{"stage1": YOEO_STEPS, "stage2": 3}, {"stage1": 8, "stage2": 0}]
+    resumed, _ = _suite(_plan(), out, bandit, resume=True)
+    assert set(resumed.runs[0].wall_seconds) == {"stage2_seconds"}, "its stage 1 ran in the first call only"
+    assert set(resumed.runs[0].seconds) == {"stage1_seconds", "stage2_seconds"}
+    assert set(resumed.runs[1].wall_seconds) == {"stage1_seconds", "stage2_seconds"}

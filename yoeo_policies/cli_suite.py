@@ -79,7 +79,9 @@ def cmd_train_suite(args: argparse.Namespace) -> int:
         overwrite=args.overwrite, checkpoint_interval_s=args.checkpoint_interval, progress=not args.no_progress)
     print(f"{'run':<40} {'status':<11} steps")
     for run in result.runs:
-        steps = ", ".join(f"{stage} {run.steps.get(stage, 0)}/{total}" for stage, total in run.totals.items())
+        steps = ", ".join(f"{stage} {run.steps.get(stage, 0)}/{total}" + (
+            f" ({run.wall_seconds[f'{stage}_seconds']:.1f} s)" if f"{stage}_seconds" in run.wall_seconds else "")
+            for stage, total in run.totals.items())
         print(f"{run.name:<40} {run.status:<11} {steps}{' (ended early by --finish-by)' if run.ended_early else ''}")
     rate = result.steps_this_call / result.wall_seconds if result.wall_seconds > 0 else 0.0
     print(f"{result.steps_this_call} steps in {result.wall_seconds:.1f} s ({rate:.0f} steps/s over all runs) on "

@@ -147,7 +147,14 @@ class SuitePlan:
 
 @dataclass
 class SuiteRunStatus:
-    """Where one run of a suite stands after a call."""
+    """Where one run of a suite stands after a call.
+
+    ``seconds`` are the run's own timings (``{stage}_seconds``, over all calls): the time of its own turns. On
+    CUDA, where a turn only queues its steps on the run's stream and other runs' turns overlap them on the device,
+    they understate what the stage took. ``wall_seconds`` are this call's wall-clock span of each stage that ran
+    in it, from the start of its first turn to the end of its last (other runs' turns in between included; a
+    finished stage's last turn waits for its stream), which is what it took beside the other runs.
+    """
 
     name: str
     algorithm: str
@@ -160,6 +167,7 @@ class SuiteRunStatus:
     out_dir: str
     resume_point: str | None
     ended_early: bool = False  # finish_by ended its last stage before the planned steps (totals are what ran)
+    wall_seconds: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -317,6 +325,7 @@ class _Member:
         self.status = "running"
         self.ended_early = False
         self.finished_state: dict[str, Any] | None = None
+        self.spans: dict[str, list[float]] = {}  # stage -> [start of its first turn, end of its last] this call
 
     @classmethod
     def open(cls, spec: SuiteRunSpec, dataset: EpisodeDataset, config: YOEOConfig | BCConfig, out: Path,
@@ -369,10 +378,16 @@ class _Member:
 
     def advance(self, steps: int, deadline: float | None) -> int:
         assert self.run is not None
-        before = self.run.steps_done
+        before = self.run.progress_state()["steps"]
+        start = time.perf_counter()
         with self._turn():
             self.run.advance(steps, deadline)
-        return self.run.steps_done - before
+        end = time.perf_counter()
+        after = self.run.progress_state()["steps"]
+        for stage, done in after.items():
+            if done != before.get(stage, 0):
+                self.spans.setdefault(stage, [start, end])[1] = end
+        return sum(after.values()) - sum(before.values())
 
     def end_early(self) -> bool:
         """End the run's last stage where it stands (see :meth:`StagedRun.end_last_stage_now`)."""
@@ -411,7 +426,8 @@ class _Member:
         return SuiteRunStatus(spec.name, spec.algorithm, spec.dataset, spec.seed, self.status,
                               {k: int(v) for k, v in steps.items()}, {k: int(v) for k, v in totals.items()},
                               {k: float(v) for k, v in seconds.items()}, str(self.out_dir), resume_point,
-                              self.ended_early)
+                              self.ended_early,
+                              {f"{stage}_seconds": end - start for stage, (start, end) in self.spans.items()})
 
 
 def finished_run_state(run_dir: str | Path) -> dict[str, Any] | None:
