@@ -225,30 +225,51 @@ def test_compile_losses_passes_inductor_options_to_its_compilations(monkeypatch)
     assert all(o == {"fallback_random": True, "triton.persistent_reductions": False} for o in seen)
 
 
-def test_compiled_losses_give_the_eager_updates():
-    """``compile_losses`` (losses, optimiser steps and EMA) fuses kernels but must not change a single update."""
+def _bandit_updates(prepare, steps: int) -> tuple[list[float], YOEOLearner]:
+    """A learner seeded alike each time, ``prepare(learner)`` (its optimisers), then ``steps`` stage-1 and
+    ``steps`` stage-2 updates on one contextual bandit's batches; returns their logged losses and the learner."""
     from yoeo_policies.data import contextual_bandit_dataset
 
     sampler = NStepSampler(contextual_bandit_dataset(500), n=1)
-    config = YOEOConfig(n_step=1)
-    runs = []
-    for compiled in (False, True):
-        torch.manual_seed(0)
-        learner = YOEOLearner(2, 1, config)
+    torch.manual_seed(0)
+    learner = YOEOLearner(2, 1, YOEOConfig(n_step=1))
+    prepare(learner)
+    torch.manual_seed(1)
+    losses = [float(learner.value_step(sampler.sample(64, 5))["value/loss"]) for _ in range(steps)]
+    losses += [float(learner.action_value_step(sampler.sample(64, 5))["q/loss"]) for _ in range(steps)]
+    return losses, learner
+
+
+def test_compiled_losses_give_the_eager_updates():
+    """``compile_losses`` (losses, optimiser steps and EMA) fuses kernels but must not change a single update."""
+    def compiled(learner):
         learner.make_optimizers()
-        if compiled:
-            learner.compile_losses()
-        torch.manual_seed(1)
-        values = [float(learner.value_step(sampler.sample(64, 5))["value/loss"]) for _ in range(3)]
-        values += [float(learner.action_value_step(sampler.sample(64, 5))["q/loss"]) for _ in range(3)]
+        learner.compile_losses()
+
+    runs = []
+    for prepare in (YOEOLearner.make_optimizers, compiled):
+        values, learner = _bandit_updates(prepare, 3)
         runs.append((values, [learner.actor.net.layers[0].weight.detach().clone(),
                               learner.q.net.layers[1].weight.detach().clone(),
                               learner.value_target.head.layers[1].weight.detach().clone()]))
     np.testing.assert_allclose(runs[1][0], runs[0][0], rtol=1e-5)
-    for compiled, eager in zip(runs[1][1], runs[0][1]):
+    for compiled_weight, eager in zip(runs[1][1], runs[0][1]):
         # Adam divides by sqrt(v): a gradient near zero turns float reordering into up to 1e-6 of weight
-        torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(compiled_weight, eager, rtol=1e-5, atol=1e-5)
     assert runs[0][1][0].abs().sum() > 0
+
+
+def test_the_capturable_optimisers_of_eager_cuda_steps_give_the_default_updates():
+    """The eager CUDA path steps fused, capturable Adam/AdamW (weight decay as wd / lr); on the CPU, where torch
+    has that kernel too, it must make the updates the default optimisers make."""
+    _, default = _bandit_updates(YOEOLearner.make_optimizers, 5)
+    _, fused = _bandit_updates(lambda learner: learner.make_optimizers(capturable=True), 5)
+    assert fused.optimizers["q"].defaults["fused"] and not default.optimizers["q"].defaults["fused"]
+    for a, b in zip(fused.parameters(), default.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    torch.manual_seed(0)
+    untrained = YOEOLearner(2, 1, YOEOConfig(n_step=1))
+    assert any((a != b).any() for a, b in zip(default.parameters(), untrained.parameters())), "it trained"
 
 
 def test_compile_losses_auto_compiles_on_cuda_and_for_long_cpu_runs_with_a_compiler(monkeypatch):
