@@ -10,14 +10,17 @@
 set -u
 DATA=${DATA:-pack:/tmp/packs/halfcheetah-medium}; DEVICE=${DEVICE:-cuda}; ROOT=${ROOT:-/tmp/paths}
 STEPS1=${STEPS1:-200000}; STEPS2=${STEPS2:-100000}; SNAP=${SNAP:-25000}; PATHS=${PATHS:-c_c c_e c_n e_e e_c}
+declare -A how_run=([c_c]="" [c_e]="--compile-losses off" [c_n]="--compile-losses off --capture none" [e_e]=""
+                    [e_c]="--compile-losses on")
+for run in $PATHS; do
+  [ -n "${how_run[$run]+set}" ] || { echo "unknown run $run in PATHS; known: c_c c_e c_n e_e e_c"; exit 2; }
+done
 mkdir -p $ROOT
 train() { python3 -m yoeo_policies.cli train --dataset $DATA --device $DEVICE --checkpoint-interval 1e9 "$@"; }
 first="--seed 3 --value-steps $STEPS1 --q-steps $STEPS2 --snapshot-interval $SNAP --stop-after-steps $STEPS1"
 case " $PATHS" in *" c_"*) train --out $ROOT/base_c $first > $ROOT/base_c.log 2>&1 & ;; esac
 case " $PATHS" in *" e_"*) train --out $ROOT/base_e $first --compile-losses off > $ROOT/base_e.log 2>&1 & ;; esac
 wait
-declare -A how_run=([c_c]="" [c_e]="--compile-losses off" [c_n]="--compile-losses off --capture none" [e_e]=""
-                    [e_c]="--compile-losses on")
 for run in $PATHS; do
   cp -r $ROOT/base_${run:0:1} $ROOT/$run
   train --out $ROOT/$run --resume ${how_run[$run]} > $ROOT/$run.log 2>&1 &
