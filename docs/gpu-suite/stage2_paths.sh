@@ -13,7 +13,7 @@ STEPS1=${STEPS1:-200000}; STEPS2=${STEPS2:-100000}; SNAP=${SNAP:-25000}; PATHS=$
 declare -A how_run=([c_c]="" [c_e]="--compile-losses off" [c_n]="--compile-losses off --capture none" [e_e]=""
                     [e_c]="--compile-losses on")
 for run in $PATHS; do
-  [ -n "${how_run[$run]+set}" ] || { echo "unknown run $run in PATHS; known: c_c c_e c_n e_e e_c"; exit 2; }
+  [ -n "${how_run[$run]+set}" ] || { echo "unknown run $run in PATHS; known: ${!how_run[*]}"; exit 2; }
 done
 mkdir -p $ROOT
 train() { python3 -m yoeo_policies.cli train --dataset $DATA --device $DEVICE --checkpoint-interval 1e9 "$@"; }

@@ -1,7 +1,7 @@
 # after stage2_paths.sh: score each of its runs' final actor and non-parametric policy (warp, 100 episodes; BACKEND
 # and EPISODES may say otherwise) and return the evaluations as $OUT/paths_eval.tgz:
-#   bash docs/gpu-suite/stage2_paths_eval.sh [ROOT]      (PATHS: the runs, as for stage2_paths.sh)
-ROOT=$(realpath ${1:-/tmp/paths}); PATHS=${PATHS:-c_c c_e c_n e_e e_c}
+#   bash docs/gpu-suite/stage2_paths_eval.sh [ROOT]      (PATHS: the runs; default: those stage2_paths.sh trained)
+ROOT=$(realpath ${1:-/tmp/paths}); PATHS=${PATHS:-$(cd $ROOT && ls -d [ce]_[cen] 2>/dev/null)}
 BACKEND=${BACKEND:-warp}; EPISODES=${EPISODES:-100}
 [ -d /tmp/code ] && cd /tmp/code && export PYTHONPATH=/tmp/site:/tmp/code; export PYTHONUNBUFFERED=1
 for run in $PATHS; do
