@@ -1,15 +1,15 @@
-# What makes the eager runs' actors saturate (docs/gpu-suite/README.md, the plan). Seed 3's run to the end of its
-# stage 1 twice, compiled (the default) and eager (--compile-losses off, with CUDA graphs, as the eager suites of
+# What makes the eager runs' actors saturate (docs/gpu-suite/README.md, the plan). One seed's run (SEED, default 3)
+# to the end of its stage 1 twice, compiled (the default) and eager (--compile-losses off, with CUDA graphs, as the eager suites of
 # 2026-12-21/22 ran). Then stage 2 (a snapshot every SNAP steps) resumed from those two resume points in five ways:
 # from the compiled stage 1 compiled, eager, and eager without CUDA graphs; from the eager stage 1 eager and
 # compiled. Each run is its own process, the five at once; then every run's saturation at each snapshot
 # (bench/actor_saturation_snapshots.py) goes to ROOT/saturation.txt. Run from a checkout (or /tmp/code):
 #   DATA=pack:/tmp/packs/halfcheetah-medium DEVICE=cuda ROOT=/tmp/paths bash docs/gpu-suite/stage2_paths.sh
-# (defaults: those, with STEPS1=200000 STEPS2=100000 SNAP=25000 and PATHS="c_c c_e c_n e_e e_c", a subset of
+# (defaults: those, with SEED=3 STEPS1=200000 STEPS2=100000 SNAP=25000 and PATHS="c_c c_e c_n e_e e_c", a subset of
 # which may be named; a CPU dry run: DEVICE=cpu and a few steps)
 set -u
 DATA=${DATA:-pack:/tmp/packs/halfcheetah-medium}; DEVICE=${DEVICE:-cuda}; ROOT=${ROOT:-/tmp/paths}
-STEPS1=${STEPS1:-200000}; STEPS2=${STEPS2:-100000}; SNAP=${SNAP:-25000}; PATHS=${PATHS:-c_c c_e c_n e_e e_c}
+SEED=${SEED:-3}; STEPS1=${STEPS1:-200000}; STEPS2=${STEPS2:-100000}; SNAP=${SNAP:-25000}; PATHS=${PATHS:-c_c c_e c_n e_e e_c}
 declare -A how_run=([c_c]="" [c_e]="--compile-losses off" [c_n]="--compile-losses off --capture none" [e_e]=""
                     [e_c]="--compile-losses on")
 for run in $PATHS; do
@@ -17,7 +17,7 @@ for run in $PATHS; do
 done
 mkdir -p $ROOT
 train() { python3 -m yoeo_policies.cli train --dataset $DATA --device $DEVICE --checkpoint-interval 1e9 "$@"; }
-first="--seed 3 --value-steps $STEPS1 --q-steps $STEPS2 --snapshot-interval $SNAP --stop-after-steps $STEPS1"
+first="--seed $SEED --value-steps $STEPS1 --q-steps $STEPS2 --snapshot-interval $SNAP --stop-after-steps $STEPS1"
 case " $PATHS" in *" c_"*) train --out $ROOT/base_c $first > $ROOT/base_c.log 2>&1 & ;; esac
 case " $PATHS" in *" e_"*) train --out $ROOT/base_e $first --compile-losses off > $ROOT/base_e.log 2>&1 & ;; esac
 wait
