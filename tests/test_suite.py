@@ -135,6 +135,7 @@ def test_time_limit_zero_writes_resume_points_for_every_run(bandit, tmp_path):
     ({"runs": [{"name": "x", "dataset": "d", "lr": 1}]}, "unknown field"),
     ({"runs": [{"name": "x", "dataset": "d"}], "chunk_steps": 0}, "chunk_steps"),
     ({"runs": [{"name": "x", "dataset": "d"}], "extra": 1}, "unknown suite plan field"),
+    ({"runs": [{"name": "x", "dataset": "d"}], "device": "cpu"}, "unknown suite plan field"),
 ])
 def test_bad_plans_are_refused_with_the_reason(plan, message):
     with pytest.raises(SuitePlanError, match=message):
@@ -179,8 +180,36 @@ def test_cli_trains_a_suite_from_packs_and_resumes(bandit, tmp_path, capsys):
     assert (out / "y0" / "checkpoint" / "config.json").is_file() and (out / "b0" / "checkpoint").is_dir()
 
 
-def test_cli_needs_a_plan_or_datasets(tmp_path):
+def test_cli_needs_a_plan_or_datasets(tmp_path, capsys):
     assert main(["train-suite", "--out", str(tmp_path / "s")]) == 2
+    assert "give a plan file or --datasets (or --resume alone" in capsys.readouterr().err
+    plan = tmp_path / "plan.json"
+    plan.write_text(json.dumps({"runs": [{"name": "x", "dataset": "d"}]}))
+    assert main(["train-suite", str(plan), "--datasets", "d", "--out", str(tmp_path / "s")]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert main(["train-suite", "--out", str(tmp_path / "s"), "--resume"]) == 2
+    assert "has no recorded suite plan (suite_plan.json)" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("plan_args", [[], ["suite_plan.json"]], ids=["recorded-plan", "recorded-plan-as-file"])
+def test_cli_resumes_a_suite_from_the_plan_it_recorded(bandit, tmp_path, capsys, plan_args):
+    pack = tmp_path / "bandit-pack"
+    write_pack(bandit, pack)
+    plan = tmp_path / "plan.json"
+    plan.write_text(json.dumps({"chunk_steps": 5, "runs": [
+        {"name": "y0", "dataset": f"pack:{pack}", "config": _overrides(tiny_yoeo(YOEO_STEPS))},
+        {"name": "y1", "dataset": f"pack:{pack}", "seed": 1, "config": _overrides(tiny_yoeo(YOEO_STEPS))}]}))
+    out = tmp_path / "suite"
+    assert main(["train-suite", str(plan), "--out", str(out), "--device", "cpu", "--time-limit", "0",
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    recorded = [str(out / name) for name in plan_args]
+    assert main(["train-suite", *recorded, "--out", str(out), "--device", "cpu", "--resume", "--no-progress"]) == 0
+    status = json.loads((out / "suite.json").read_text())
+    assert status["finished"] and [r["name"] for r in status["runs"]] == ["y0", "y1"]
+    assert [r["seed"] for r in status["runs"]] == [0, 1]
+    assert all(r["steps"] == {"stage1": YOEO_STEPS, "stage2": YOEO_STEPS} for r in status["runs"])
 
 
 def test_finish_by_ends_last_stages_where_they_stand_and_stops_the_rest(bandit, tmp_path):

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
-from .suite import SuitePlan, SuitePlanError, expand_runs, train_suite
+from .suite import PLAN_FILE, SuitePlan, SuitePlanError, expand_runs, read_plan, recorded_plan, train_suite
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
@@ -17,7 +16,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         "train-suite", help="train several runs (datasets x algorithms x seeds) in one process, resumably",
         description="Advance several YOEO/BC runs in turns in one process (on CUDA each on its own stream, so "
                     "their small kernels overlap). Give a plan file, or --datasets with --algorithms and --seeds.")
-    p.add_argument("plan", nargs="?", default=None, help="suite plan JSON ({'runs': [{name, dataset, ...}]})")
+    p.add_argument("plan", nargs="?", default=None,
+                   help="suite plan JSON ({'runs': [{name, dataset, ...}]}); with --resume it may be left out to "
+                        "continue the plan recorded in OUT/suite_plan.json")
     p.add_argument("--datasets", nargs="+", default=None, help="dataset specs, as for yoeo train --dataset")
     p.add_argument("--algorithms", nargs="+", default=["yoeo", "bc"], choices=["yoeo", "bc"])
     p.add_argument("--seeds", nargs="+", type=int, default=[0])
@@ -39,21 +40,20 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
 
 
 def build_plan(args: argparse.Namespace) -> SuitePlan:
-    """The plan of the command line: the plan file, or the cross product of ``--datasets``/``--algorithms``/
-    ``--seeds``; the ``--*-steps`` options override every run's steps."""
-    if (args.plan is None) == (args.datasets is None):
-        raise SuitePlanError("give either a plan file or --datasets (not both)")
+    """The plan of the command line: the plan file, the cross product of ``--datasets``/``--algorithms``/
+    ``--seeds``, or (``--resume`` with neither) the plan recorded in the suite directory; the ``--*-steps`` options
+    override every run's steps."""
+    if args.plan is not None and args.datasets is not None:
+        raise SuitePlanError("give a plan file or --datasets, not both")
     if args.plan is not None:
-        path = Path(args.plan)
-        try:
-            data = json.loads(path.read_text())
-        except OSError as exc:
-            raise SuitePlanError(f"cannot read the suite plan {path}: {exc.strerror or exc}") from exc
-        except json.JSONDecodeError as exc:
-            raise SuitePlanError(f"{path} is not valid JSON: {exc}") from exc
-        plan = SuitePlan.from_dict(data)
-    else:
+        plan = read_plan(args.plan)
+    elif args.datasets is not None:
         plan = SuitePlan(expand_runs(args.datasets, args.algorithms, args.seeds))
+    elif args.resume:
+        plan = recorded_plan(args.out)
+    else:
+        raise SuitePlanError("give a plan file or --datasets (or --resume alone, to continue the plan recorded in "
+                             f"{Path(args.out) / PLAN_FILE})")
     for run in plan.runs:
         overrides: dict[str, Any] = run.config
         if run.algorithm == "yoeo":

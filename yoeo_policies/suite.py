@@ -15,6 +15,7 @@ config, but not bit-reproducible from its seed alone.
     yoeo train-suite plan.json --out runs/ --time-limit 540          # stops cleanly, writes resume points
     yoeo train-suite plan.json --out runs/ --time-limit 540 --resume # continues every unfinished run
     yoeo train-suite plan.json --out runs/ --finish-by 480 --time-limit 580  # a wall-clock training budget
+    yoeo train-suite --out runs/ --resume                            # the plan recorded in runs/suite_plan.json
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ PLAN_FORMAT = "yoeo-train-suite"
 PLAN_VERSION = 1
 PLAN_FILE = "suite_plan.json"
 STATUS_FILE = "suite.json"
+#: what :func:`train_suite` records in ``PLAN_FILE`` beside the plan itself (the plan alone is read back from it)
+RECORD_FIELDS = ("device", "configs")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
 Algorithm = Literal["yoeo", "bc"]
@@ -131,18 +134,49 @@ class SuitePlan:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "SuitePlan":
-        """Inverse of :meth:`to_dict`; the ``format`` entry is optional in hand-written plans."""
+        """Inverse of :meth:`to_dict`; the ``format`` entry is optional in hand-written plans. A plan with its
+        format entry may also hold what a suite records beside it (:data:`RECORD_FIELDS`, as ``OUT/suite_plan.json``
+        does); those are not part of the plan and are left out."""
         if not isinstance(data, Mapping):
             raise SuitePlanError("a suite plan is a JSON object with a 'runs' list")
         fmt = data.get("format")
-        if fmt is not None and (fmt.get("name") != PLAN_FORMAT or fmt.get("version") != PLAN_VERSION):
+        if fmt is not None and (not isinstance(fmt, Mapping) or fmt.get("name") != PLAN_FORMAT
+                                or fmt.get("version") != PLAN_VERSION):
             raise SuitePlanError(f"not a {PLAN_FORMAT} v{PLAN_VERSION} plan: format {fmt!r}")
-        unknown = set(data) - {"format", "chunk_steps", "runs"}
+        unknown = set(data) - {"format", "chunk_steps", "runs"} - (set(RECORD_FIELDS) if fmt is not None else set())
         if unknown:
             raise SuitePlanError(f"unknown suite plan field(s) {sorted(unknown)}; known: chunk_steps, runs")
         if not isinstance(data.get("runs"), list):
             raise SuitePlanError("a suite plan needs a 'runs' list")
         return cls(runs=list(data["runs"]), chunk_steps=data.get("chunk_steps", 200))
+
+
+def read_plan(path: str | Path) -> SuitePlan:
+    """The suite plan in the JSON file ``path``: a hand-written plan, or a suite's recorded ``suite_plan.json``.
+
+    Raises :class:`SuitePlanError` naming the file when it cannot be read or is not a plan.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise SuitePlanError(f"cannot read the suite plan {path}: {exc.strerror or exc}") from exc
+    except json.JSONDecodeError as exc:
+        raise SuitePlanError(f"{path} is not valid JSON: {exc}") from exc
+    try:
+        return SuitePlan.from_dict(data)
+    except SuitePlanError as exc:
+        raise SuitePlanError(f"{path}: {exc}") from exc
+
+
+def recorded_plan(out_dir: str | Path) -> SuitePlan:
+    """The plan that :func:`train_suite` recorded in ``out_dir`` (``suite_plan.json``), to continue that suite
+    without its original plan file. Raises :class:`SuitePlanError` when ``out_dir`` has none."""
+    path = Path(out_dir) / PLAN_FILE
+    if not path.is_file():
+        raise SuitePlanError(f"{out_dir} has no recorded suite plan ({PLAN_FILE}): it is not a suite directory, "
+                             "or its suite never started; give the plan file")
+    return read_plan(path)
 
 
 @dataclass
