@@ -10,10 +10,11 @@ graph on another stream that reads them later gets that replay's offset instead 
 numbers, and a run can repeat its own draws from one step to the next.
 
 Each of ``--streams`` graphs does ``--work`` matrix products (so that its random draw comes well after its replay
-began), then draws ``--size`` uniform numbers. Every graph is replayed ``--replays`` times, the streams in turn as a
+began), then draws ``--size`` uniform numbers. Every graph is replayed ``--replays`` times, the graphs in turn as a
 suite does, and every draw is kept. Rows: the generator the graphs draw from (the shared default, or one generator
-per graph registered with it, where this torch has ``CUDAGraph.register_generator_state``) and the number of
-draws that repeat an earlier draw of any graph. With correct graph-safe RNG every count is 0. A CUDA check, not a
+per graph registered with it, where this torch has ``CUDAGraph.register_generator_state``), whether the graphs
+replay on their own streams (as a suite's runs do) or all on one, and the number of draws that repeat an earlier
+draw of any graph. With correct graph-safe RNG every count is 0; the two other rows are the candidate fixes. A CUDA check, not a
 timing; it exits with a message on a machine without CUDA.
 """
 
@@ -38,8 +39,10 @@ def repeated_draws(draws: torch.Tensor) -> int:
     return int(draws.shape[0] - torch.unique(draws, dim=0).shape[0])
 
 
-def probe(streams: int, replays: int, work: int, size: int, own_generators: bool, seed: int = 0) -> dict:
-    """Capture ``streams`` graphs, replay them in turn on their own streams, and count the repeated draws."""
+def probe(streams: int, replays: int, work: int, size: int, own_generators: bool, one_stream: bool = False,
+          seed: int = 0) -> dict:
+    """Capture ``streams`` graphs, replay them in turn on their own streams (``one_stream``: all on one stream,
+    so that the replays run one after the other), and count the repeated draws."""
     device = torch.device("cuda")
     torch.manual_seed(seed)
     graphs, draws_of, histories, lanes = [], [], [], []
@@ -69,7 +72,7 @@ def probe(streams: int, replays: int, work: int, size: int, own_generators: bool
         graphs.append(graph)
         draws_of.append(draw)
         histories.append(torch.empty(replays, size, device=device))
-        lanes.append(torch.cuda.Stream())
+        lanes.append(lanes[0] if one_stream and lanes else torch.cuda.Stream())
     for lane in lanes:
         lane.wait_stream(torch.cuda.current_stream())
     for step in range(replays):
@@ -82,6 +85,7 @@ def probe(streams: int, replays: int, work: int, size: int, own_generators: bool
     return {
         "streams": streams, "replays": replays, "work": work, "size": size,
         "generator": "one per graph" if own_generators else "shared default",
+        "replayed_on": "one stream" if one_stream else "own streams",
         "draws": streams * replays,
         "repeated_draws": repeated_draws(torch.cat(histories)),
         "repeated_within_a_graph": within,
@@ -102,13 +106,13 @@ def main(argv: list[str] | None = None) -> int:
         print("graph_rng_race.py needs a CUDA device; this machine has none", file=sys.stderr)
         return 2
     can_register = hasattr(torch.cuda.CUDAGraph, "register_generator_state")
-    variants = [False, True] if can_register else [False]
-    rows = [probe(n, args.replays, args.work, args.size, own) for own in variants for n in args.streams]
-    header = ["generator", "streams", "draws", "repeated draws", "repeated within a graph"]
+    variants = [(False, False), (False, True)] + ([(True, False)] if can_register else [])
+    rows = [probe(n, args.replays, args.work, args.size, own, one) for own, one in variants for n in args.streams]
+    header = ["generator", "replayed on", "graphs", "draws", "repeated draws", "repeated within a graph"]
     print(f"torch {torch.__version__} on {torch.cuda.get_device_name()}; {args.replays} replays per graph, "
           f"{args.work} matrix products before each draw of {args.size}")
-    for line in text_table(header, [[r["generator"], str(r["streams"]), str(r["draws"]), str(r["repeated_draws"]),
-                                     str(r["repeated_within_a_graph"])] for r in rows]):
+    for line in text_table(header, [[r["generator"], r["replayed_on"], str(r["streams"]), str(r["draws"]),
+                                     str(r["repeated_draws"]), str(r["repeated_within_a_graph"])] for r in rows]):
         print(line)
     if args.json:
         meta = {"torch": torch.__version__, "device": torch.cuda.get_device_name(), "rows": rows,
