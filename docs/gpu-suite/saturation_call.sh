@@ -1,7 +1,7 @@
 # wait until the train-suites have exited (or DEADLINE, seconds since 1970 on the device's clock), then measure every
 # run's actor saturation at each snapshot and at its end (bench/actor_saturation_snapshots.py on the run's dataset)
 # and return the tables, the suites' logs and summaries and the runs' configs as $OUT/saturation.tgz:
-#   bash docs/gpu-suite/saturation_call.sh DEADLINE /tmp/suite_pair /tmp/suite_alone
+#   bash docs/gpu-suite/saturation_call.sh DEADLINE /tmp/suite_pair /tmp/suite_huber_alone
 # (session 30's plan: s30_plan_tdloss_pair.json and s30_plan_tdloss_huber_alone.json, each started by train_bg.sh)
 DEADLINE=${1:?deadline (epoch seconds)}; shift
 [ -n "$OUT" ] || { echo "no \$OUT"; exit 3; }
