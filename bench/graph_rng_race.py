@@ -56,19 +56,20 @@ def probe(streams: int, replays: int, work: int, size: int, own_generators: bool
         graph = torch.cuda.CUDAGraph()
         if generator is not None:
             graph.register_generator_state(generator)
+
+        def step(weights=weights, draw=draw, generator=generator) -> None:
+            hidden = weights
+            for _ in range(work):
+                hidden = torch.tanh(hidden @ weights)
+            draw.copy_(torch.rand(size, device=device, generator=generator))
+
         side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(side):  # the warm-up a capture needs, as CapturedStep does
-            hidden = weights
-            for _ in range(work):
-                hidden = torch.tanh(hidden @ weights)
-            draw.copy_(torch.rand(size, device=device, generator=generator))
+            step()
         torch.cuda.current_stream().wait_stream(side)
         with torch.cuda.graph(graph):
-            hidden = weights
-            for _ in range(work):
-                hidden = torch.tanh(hidden @ weights)
-            draw.copy_(torch.rand(size, device=device, generator=generator))
+            step()
         graphs.append(graph)
         draws_of.append(draw)
         histories.append(torch.empty(replays, size, device=device))

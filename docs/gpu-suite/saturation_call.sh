@@ -5,8 +5,7 @@
 # (session 30's plan: s30_plan_tdloss_pair.json and s30_plan_tdloss_huber_alone.json, each started by train_bg.sh)
 DEADLINE=${1:?deadline (epoch seconds)}; shift
 [ -n "$OUT" ] || { echo "no \$OUT"; exit 3; }
-while pgrep -f "[y]oeo_policies.cli train-suite" > /dev/null && [ $(date +%s) -lt $DEADLINE ]; do sleep 5; done
-echo "suites done or deadline: $(date +%s), still running: $(pgrep -fc '[y]oeo_policies.cli train-suite')"
+bash docs/gpu-suite/wait_suites.sh $DEADLINE
 cd /tmp/code && export PYTHONPATH=/tmp/site:/tmp/code PYTHONUNBUFFERED=1
 mkdir -p /tmp/saturation
 for s in "$@"; do
