@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from yoeo_policies.algorithm import YOEOLearner
-from yoeo_policies.capture import CapturedStep, should_capture
+from yoeo_policies.capture import CapturedStep, register_with_graph, should_capture
 from yoeo_policies.config import YOEOConfig
 from yoeo_policies.data import contextual_bandit_dataset
 from yoeo_policies.data.nstep import NStepSampler
@@ -48,3 +48,25 @@ def test_captured_steps_update_parameters_and_resample_batches():
     td = [float(stage2()["q/td_loss"]) for _ in range(200)]
     assert all(torch.isfinite(torch.tensor(td)))
     assert not torch.equal(actor_before, learner.actor.net.layers[0].weight)
+
+
+def test_only_a_cuda_generator_is_registered_with_a_graph():
+    with pytest.raises(ValueError, match="only a CUDA generator"):
+        register_with_graph(object(), torch.Generator())  # type: ignore[arg-type]
+
+
+@cuda
+def test_a_captured_step_draws_from_its_registered_generator_as_the_eager_step_does():
+    def drawing_step(generator):
+        return lambda: {"u": torch.rand(8, device="cuda", generator=generator)}
+
+    torch.cuda.manual_seed(0)
+    ours = torch.Generator(device="cuda").manual_seed(3)
+    default_before = torch.cuda.get_rng_state()
+    step = CapturedStep(drawing_step(ours), capture=True, generators=(ours,))
+    replays = [step()["u"].clone() for _ in range(3)]
+    eager_generator = torch.Generator(device="cuda").manual_seed(3)
+    eager = [drawing_step(eager_generator)()["u"] for _ in range(step.steps_done + 3)]
+    for got, expected in zip(replays, eager[step.steps_done:]):
+        assert torch.equal(got, expected)
+    assert torch.equal(torch.cuda.get_rng_state(), default_before)

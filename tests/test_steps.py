@@ -113,3 +113,35 @@ def test_stage2_builds_its_table_at_the_start_and_on_resume_keeps_it_out_of_the_
     assert resumed.advance() and resumed.done
     gc.collect()
     assert table() is None
+
+
+def test_the_steps_draw_every_random_number_from_their_generator(bandit):
+    config = tiny_config(value_members=3, q_members=2)
+    sampler = NStepSampler(bandit, n=1)
+    runs = {}
+    for name, seed in (("a", 5), ("again", 5), ("other", 6)):
+        learner = _learner(config)
+        generator = torch.Generator().manual_seed(seed)
+        default_before = torch.get_rng_state()
+        for stage in ("stage1", "stage2"):
+            step = training_step(learner, sampler, 16, stage, generator=generator)
+            for _ in range(3):
+                step()
+        assert torch.equal(torch.get_rng_state(), default_before), "a step drew from torch's default generator"
+        runs[name] = _parameters(learner)
+    for key in runs["a"]:
+        assert torch.equal(runs["a"][key], runs["again"][key]), key
+    assert any(not torch.equal(runs["a"][k], runs["other"][k]) for k in runs["a"] if k.startswith(("q.", "actor.")))
+
+
+def test_the_learner_draws_the_losses_random_numbers_in_the_shapes_they_use():
+    config = tiny_config(value_members=3, q_members=2)
+    learner = _learner(config)
+    taus, next_taus = learner.draw_value_fractions(3, 16, torch.device("cpu"), torch.Generator().manual_seed(0))
+    assert taus.shape == next_taus.shape == (3, 16, 4) and 0 <= float(taus.min()) and float(taus.max()) < 1
+    draws = learner.draw_action_samples(2, 16, torch.device("cpu"), torch.Generator().manual_seed(0))
+    assert draws.noise.shape == draws.uniform.shape == (2, 16, 3, 1)
+    config.action_value.use_uniform_regularizer = False
+    assert learner.draw_action_samples(2, 16, torch.device("cpu")).uniform is None
+    config.action_value.regularizer_weight = 0.0
+    assert learner.draw_action_samples(2, 16, torch.device("cpu")) == (None, None)

@@ -314,3 +314,21 @@ def test_cli_bc_round_trip_with_the_steps_hook(tmp_path, capsys):
     assert saved["bc_config"]["seed"] == 3 and saved["training"]["steps"] == 12
     assert main([*common, "--out", run, "--resume", "--seed", "4"]) == 0  # finished: says so, changes nothing
     assert "has finished" in capsys.readouterr().err
+
+
+def test_restoring_rng_state_restores_the_runs_training_generator_unless_the_resume_point_predates_it():
+    from yoeo_policies.resume import restore_rng, rng_state
+
+    cpu = torch.device("cpu")
+    generator = torch.Generator().manual_seed(1)
+    torch.rand(5, generator=generator)
+    tensors: dict[str, torch.Tensor] = {}
+    saved = rng_state(cpu, tensors, generator)
+    expected = torch.rand(5, generator=generator)
+    fresh = torch.Generator().manual_seed(1)
+    assert restore_rng(saved, tensors, cpu, fresh) is True
+    assert torch.equal(torch.rand(5, generator=fresh), expected)
+    older = {k: v for k, v in tensors.items() if k != "rng.training"}
+    seeded = torch.Generator().manual_seed(1)
+    assert restore_rng(saved, older, cpu, seeded) is False
+    assert torch.equal(torch.rand(5, generator=seeded), torch.rand(5, generator=torch.Generator().manual_seed(1)))

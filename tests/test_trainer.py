@@ -14,6 +14,7 @@ from yoeo_policies import BCConfig, YOEOConfig, train
 from yoeo_policies.data import collect_hopper_dataset, contextual_bandit_dataset
 from yoeo_policies.data.synthetic import contextual_bandit_best_action, contextual_bandit_reward
 from yoeo_policies.policies import ActorPolicy, NonParametricPolicy, policies_from_learner
+from yoeo_policies.trainer import seed_everything, training_generator
 
 
 def tiny_config(steps: int, **overrides) -> YOEOConfig:
@@ -189,3 +190,12 @@ def test_the_run_records_the_gemm_table_it_compiles_with(monkeypatch, tmp_path):
     assert records["table"] == {"file": "sm90.json", "capability": "sm90", "torch": "2.11.0",
                                 "entries_sha256": gemm_table.entries_sha256(entries), "complete": None}
     assert records["off"] is None
+
+
+def test_a_runs_training_generator_depends_on_its_seed_only_and_is_not_the_default_stream():
+    cpu = torch.device("cpu")
+    first = torch.rand(16, generator=training_generator(3, cpu))
+    assert torch.equal(first, torch.rand(16, generator=training_generator(3, cpu)))
+    assert not torch.equal(first, torch.rand(16, generator=training_generator(4, cpu)))
+    seed_everything(3)
+    assert not torch.equal(first, torch.rand(16))

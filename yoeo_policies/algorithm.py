@@ -12,7 +12,7 @@ from __future__ import annotations
 import copy
 import functools
 from collections.abc import Mapping
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import torch
 from torch import nn
@@ -99,6 +99,14 @@ def allow_compiled_optimizer_steps(count: int) -> None:
     config.recompile_limit = max(config.recompile_limit, _COMPILED_OPTIMIZER_STEPS + 8)
 
 
+class ActionSampleDraws(NamedTuple):
+    """The random numbers behind one stage-2 step's regulariser actions (see
+    :meth:`YOEOLearner.draw_action_samples`); a term that is off has ``None``."""
+
+    noise: torch.Tensor | None  # (E, B, K, A) standard normal: the actor-proposed actions' noise before scaling
+    uniform: torch.Tensor | None  # (E, B, K, A) uniform on [0, 1): the uniform actions before mapping to [-1, 1]
+
+
 class YOEOLearner(nn.Module):
     """The networks, optimisers and the two update steps of YOEO."""
 
@@ -126,9 +134,11 @@ class YOEOLearner(nn.Module):
         """Fuse the three loss computations (forward and backward) with ``torch.compile``.
 
         The losses and, through :meth:`compile_updates`, the optimiser steps and the EMA update are compiled;
-        the step stays a fixed sequence of kernels, so it can still be captured in a CUDA graph. Random draws
-        use the eager generator (Inductor's ``fallback_random``), which keeps them capture-safe and seeded like
-        the eager step. ``autotune``:
+        the step stays a fixed sequence of kernels, so it can still be captured in a CUDA graph. The steps draw
+        their random numbers before the compiled losses (:meth:`draw_value_fractions`,
+        :meth:`draw_action_samples`), from the generator they are given; a loss called without them draws with
+        the eager generator (Inductor's ``fallback_random``), capture-safe and seeded like the eager step.
+        ``autotune``:
 
         - ``"table"``: the matmul kernels recorded in the gemm table for this GPU's compute capability
           (:func:`yoeo_policies.gemm_table.find_table`), without benchmarking; matmuls it does not list, and devices
@@ -212,27 +222,49 @@ class YOEOLearner(nn.Module):
         return self._optimizers
 
     # ------------------------------------------------------------------ stage 1
-    def value_loss(self, batch: NStepBatch) -> torch.Tensor:
-        """Per-member n-step distributional TD loss of ``Y_psi``; returns ``(E,)``."""
+    def draw_value_fractions(
+        self, members: int, size: int, device: torch.device, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The quantile fractions of one stage-1 step: ``taus (E, B, N)`` for the predictions and ``next_taus (E, B,
+        N')`` for the target, uniform on [0, 1) from ``generator`` (``None``: torch's default for the device)."""
+        vc = self.config.value
+        taus = torch.rand(members, size, vc.num_quantiles, device=device, generator=generator)
+        next_taus = torch.rand(members, size, vc.num_target_quantiles, device=device, generator=generator)
+        return taus, next_taus
+
+    def value_loss(self, batch: NStepBatch, taus: torch.Tensor | None = None,
+                   next_taus: torch.Tensor | None = None) -> torch.Tensor:
+        """Per-member n-step distributional TD loss of ``Y_psi``; returns ``(E,)``.
+
+        ``taus``, ``next_taus``: the step's quantile fractions (:meth:`draw_value_fractions`); drawn here from
+        torch's default generator when ``None``.
+        """
         vc = self.config.value
         members, size = batch.returns.shape
-        taus = torch.rand(members, size, vc.num_quantiles, device=batch.returns.device)
+        if taus is None or next_taus is None:
+            taus, next_taus = self.draw_value_fractions(members, size, batch.returns.device)
         predictions = self.value(batch.observations, taus)
         with torch.no_grad():
-            next_taus = torch.rand(members, size, vc.num_target_quantiles, device=batch.returns.device)
             next_quantiles = self.value_target(batch.next_observations, next_taus)
             targets = batch.returns.unsqueeze(-1) + batch.discounts.unsqueeze(-1) * next_quantiles
         return quantile_huber_loss(predictions, targets, taus, vc.huber_kappa)
 
-    def _value_objective(self, batch: NStepBatch) -> tuple[torch.Tensor, torch.Tensor]:
+    def _value_objective(self, batch: NStepBatch, taus: torch.Tensor,
+                         next_taus: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The summed stage-1 loss to differentiate and the members' mean loss to log (one compiled region)."""
-        losses = self.value_loss(batch)
+        losses = self.value_loss(batch, taus, next_taus)
         return losses.sum(), losses.detach().mean()
 
-    def value_step(self, batch: NStepBatch) -> dict[str, torch.Tensor]:
-        """One stage-1 update of every Y member and its EMA target."""
+    def value_step(self, batch: NStepBatch, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """One stage-1 update of every Y member and its EMA target.
+
+        The quantile fractions come from ``generator`` (``None``: torch's default generator), drawn outside the
+        compiled loss, so that a run can draw from a generator of its own.
+        """
         optimizer = self.optimizers["value"]
-        total, mean_loss = self._value_objective(batch)
+        members, size = batch.returns.shape
+        taus, next_taus = self.draw_value_fractions(members, size, batch.returns.device, generator)
+        total, mean_loss = self._value_objective(batch, taus, next_taus)
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         self._optimizer_steps["value"]()
@@ -279,21 +311,44 @@ class YOEOLearner(nn.Module):
                                 row_levels[:, sampler.state_index, 2])
         return torch.stack([target, upper, lower], dim=-1)
 
+    def _regularizes(self) -> bool:
+        qc = self.config.action_value
+        return qc.regularizer_weight > 0 and (qc.use_actor_regularizer or qc.use_uniform_regularizer)
+
+    def draw_action_samples(
+        self, members: int, size: int, device: torch.device, generator: torch.Generator | None = None
+    ) -> ActionSampleDraws:
+        """The random numbers of one stage-2 step's regulariser actions, from ``generator`` (``None``: torch's
+        default for the device): standard normal noise ``(E, B, K, A)`` for the actor-proposed actions and uniform
+        ``[0, 1)`` draws ``(E, B, K, A)`` for the uniform ones, each ``None`` where its term is off."""
+        qc = self.config.action_value
+        shape = (members, size, qc.num_action_samples, self.act_dim)
+        regularize = self._regularizes()
+        noise = (torch.randn(shape, device=device, generator=generator)
+                 if regularize and qc.use_actor_regularizer else None)
+        uniform = (torch.rand(shape, device=device, generator=generator)
+                   if regularize and qc.use_uniform_regularizer else None)
+        return ActionSampleDraws(noise, uniform)
+
     def action_value_loss(
-        self, batch: NStepBatch, value_levels: torch.Tensor | None = None
+        self, batch: NStepBatch, value_levels: torch.Tensor | None = None,
+        draws: ActionSampleDraws | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Eq. 2 with Eq. 3 for every ``Q_e`` on its own batch; returns the summed loss and metrics.
 
         ``value_levels (E, B, 3)``: the batch's Y levels (median at s_{t+n}, tau_1 and tau_2 at s_t), e.g.
         gathered from :meth:`stage2_value_levels` by :func:`lookup_value_levels`; when ``None`` they come from one
-        pass of Y here. Q on data, actor-proposed and uniform actions comes from one pass of Q, to keep the step
-        to few kernels.
+        pass of Y here. ``draws``: the regulariser actions' random numbers (:meth:`draw_action_samples`); drawn
+        here from torch's default generator when ``None``. Q on data, actor-proposed and uniform actions comes from
+        one pass of Q, to keep the step to few kernels.
         """
         qc = self.config.action_value
         obs, actions = batch.observations, batch.actions
         members, size, _ = obs.shape
         samples = qc.num_action_samples
-        regularize = qc.regularizer_weight > 0 and (qc.use_actor_regularizer or qc.use_uniform_regularizer)
+        regularize = self._regularizes()
+        if draws is None:
+            draws = self.draw_action_samples(members, size, obs.device)
         with torch.no_grad():
             if value_levels is None:
                 both = torch.cat([batch.next_observations, obs], dim=1)
@@ -304,11 +359,12 @@ class YOEOLearner(nn.Module):
             targets = batch.returns + batch.discounts * next_median
             groups = [actions.unsqueeze(2)]
             if regularize and qc.use_actor_regularizer:
-                noise = (torch.randn(members, size, samples, self.act_dim, device=obs.device)
-                         * qc.actor_noise_std).clamp(-qc.actor_noise_clip, qc.actor_noise_clip)
+                assert draws.noise is not None
+                noise = (draws.noise * qc.actor_noise_std).clamp(-qc.actor_noise_clip, qc.actor_noise_clip)
                 groups.append((self.actor(obs).unsqueeze(2) + noise).clamp(-1.0, 1.0))
             if regularize and qc.use_uniform_regularizer:
-                groups.append(torch.rand(members, size, samples, self.act_dim, device=obs.device) * 2.0 - 1.0)
+                assert draws.uniform is not None
+                groups.append(draws.uniform * 2.0 - 1.0)
             all_actions = torch.cat(groups, dim=2)  # (E, B, 1 [+ K] [+ K], A)
         q_all = self.q(obs.unsqueeze(2).expand(-1, -1, all_actions.shape[2], -1), all_actions)
         q_data = q_all[:, :, 0]
@@ -345,14 +401,18 @@ class YOEOLearner(nn.Module):
         return -aggregated.mean()
 
     def action_value_step(
-        self, batch: NStepBatch, value_levels: torch.Tensor | None = None
+        self, batch: NStepBatch, value_levels: torch.Tensor | None = None, generator: torch.Generator | None = None
     ) -> dict[str, torch.Tensor]:
         """Update theta with Eq. 2, then phi against the updated ``min_e Q_e`` on member 0's states.
 
         ``value_levels``: the batch's fixed Y levels, as in :meth:`action_value_loss` (``None``: computed here).
+        The regulariser actions' random numbers come from ``generator`` (``None``: torch's default generator),
+        drawn outside the compiled loss.
         """
         q_optimizer, actor_optimizer = self.optimizers["q"], self.optimizers["actor"]
-        loss, metrics = self.action_value_loss(batch, value_levels)
+        members, size, _ = batch.observations.shape
+        draws = self.draw_action_samples(members, size, batch.observations.device, generator)
+        loss, metrics = self.action_value_loss(batch, value_levels, draws)
         q_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self._optimizer_steps["q"]()

@@ -55,7 +55,8 @@ from .data.episodes import EpisodeDataset
 from .nn import DeterministicActor
 from .resume import resume_path
 from .trainer import (DEFAULT_CHECKPOINT_INTERVAL_S, SNAPSHOT_STORAGE_DTYPE, STOP_COMPLETE, MetricsLog, StagedRun,
-                      StepFn, action_bounds, normalise_actions, resolve_device, run_within_limits, seed_everything)
+                      StepFn, action_bounds, normalise_actions, resolve_device, run_within_limits, seed_everything,
+                      training_generator)
 
 if TYPE_CHECKING:
     from .policies import BCPolicy
@@ -200,9 +201,10 @@ class StateActionSampler:
     def __len__(self) -> int:
         return int(self.observations.shape[0])
 
-    def sample(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(observations (B, obs_dim), actions (B, act_dim))``; torch's default generator of the device."""
-        indices = torch.randint(len(self), (batch_size,), device=self.device)
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(observations (B, obs_dim), actions (B, act_dim))`` drawn with ``generator`` (``None``: torch's default
+        generator of the device)."""
+        indices = torch.randint(len(self), (batch_size,), device=self.device, generator=generator)
         return self.observations[indices], self.actions[indices]
 
 
@@ -303,12 +305,14 @@ class BCRun(StagedRun):
         self.learner.to(device)
         self.learner.make_optimizers(capturable=capture)
         self.sampler = StateActionSampler(observations, actions, device)
+        self.generator = training_generator(config.seed, device)
         self.log = MetricsLog(out_path)
         self._begin(saved, tensors)
 
     def _step_fn(self, stage: str) -> StepFn:
         learner, sampler, batch = self.learner, self.sampler, self.config.batch_size
-        return lambda: learner.update(*sampler.sample(batch))
+        generator = self.generator
+        return lambda: learner.update(*sampler.sample(batch, generator))
 
     def _metadata(self, mse: float | None, snapshot_step: int | None = None) -> CheckpointMetadata:
         if snapshot_step is None:

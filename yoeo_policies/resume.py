@@ -336,33 +336,45 @@ def decode_floats(obj: Any) -> Any:
     return obj
 
 
-def rng_state(device: torch.device, tensors: dict[str, torch.Tensor]) -> dict[str, Any]:
-    """The Python, NumPy (legacy global), torch CPU and (on CUDA) the device's generator states; tensors go to
-    ``tensors``, the rest is returned as JSON."""
+def rng_state(device: torch.device, tensors: dict[str, torch.Tensor],
+              generator: torch.Generator | None = None) -> dict[str, Any]:
+    """The Python, NumPy (legacy global), torch CPU and (on CUDA) the device's generator states, and the run's
+    own training ``generator`` 's; tensors go to ``tensors``, the rest is returned as JSON."""
     version, internal, gauss = random.getstate()
     name, keys, pos, has_gauss, cached = np.random.get_state(legacy=True)  # type: ignore[misc]
     tensors["rng.torch_cpu"] = torch.get_rng_state()
     tensors["rng.numpy_keys"] = torch.from_numpy(np.asarray(keys, dtype=np.int64))
     if device.type == "cuda":
         tensors["rng.torch_cuda"] = torch.cuda.get_rng_state(device)
-    return {"python": {"version": version, "state": list(internal), "gauss_next": gauss},
-            "numpy": {"name": name, "pos": int(pos), "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
-            "cuda": device.type == "cuda"}
+    state = {"python": {"version": version, "state": list(internal), "gauss_next": gauss},
+             "numpy": {"name": name, "pos": int(pos), "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+             "cuda": device.type == "cuda"}
+    if generator is not None:
+        tensors["rng.training"] = generator.get_state()
+        state["training_device"] = generator.device.type
+    return state
 
 
-def restore_rng(saved: Mapping[str, Any], tensors: Mapping[str, torch.Tensor], device: torch.device) -> bool:
-    """Restore what :func:`rng_state` saved; returns whether the CUDA generator was restored too (``False`` when
-    the run moved between the CPU and CUDA)."""
+def restore_rng(saved: Mapping[str, Any], tensors: Mapping[str, torch.Tensor], device: torch.device,
+                generator: torch.Generator | None = None) -> bool:
+    """Restore what :func:`rng_state` saved; returns whether the device's generators were restored too
+    (``False`` when the run moved between the CPU and CUDA, or when the resume point predates runs' own
+    training generators and ``generator`` keeps its seeded start)."""
     py = saved["python"]
     random.setstate((py["version"], tuple(py["state"]), py["gauss_next"]))
     np_meta = saved["numpy"]
     keys = tensors["rng.numpy_keys"].numpy().astype(np.uint32)
     np.random.set_state((np_meta["name"], keys, np_meta["pos"], np_meta["has_gauss"], np_meta["cached_gaussian"]))
     torch.set_rng_state(tensors["rng.torch_cpu"])
+    restored_training = True
+    if generator is not None:
+        restored_training = ("rng.training" in tensors and saved.get("training_device") == generator.device.type)
+        if restored_training:
+            generator.set_state(tensors["rng.training"])
     if device.type == "cuda" and "rng.torch_cuda" in tensors:
         torch.cuda.set_rng_state(tensors["rng.torch_cuda"], device)
-        return True
-    return device.type != "cuda" and "rng.torch_cuda" not in tensors
+        return restored_training
+    return device.type != "cuda" and "rng.torch_cuda" not in tensors and restored_training
 
 
 __all__ = [

@@ -349,7 +349,8 @@ def train_suite(
 
 
 class _Member:
-    """A run of the suite with its stream and (on the CPU) its own random stream."""
+    """A run of the suite with its stream and (on the CPU) its own default random state; its training draws come
+    from the run's own generator (:func:`~yoeo_policies.trainer.training_generator`), on CUDA too."""
 
     def __init__(self, spec: SuiteRunSpec, out_dir: Path, config: YOEOConfig | BCConfig) -> None:
         self.spec, self.out_dir, self.config = spec, out_dir, config

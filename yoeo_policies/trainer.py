@@ -104,6 +104,21 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+TRAINING_DRAWS_STREAM = 1
+"""The SeedSequence key that separates a run's training draws from the draws of :func:`seed_everything`."""
+
+
+def training_generator(seed: int, device: torch.device) -> torch.Generator:
+    """The generator of a run's training draws (batch indices, quantile fractions, regulariser actions), on
+    ``device``: the run's own, so that runs trained side by side in one process draw independently, each as it
+    would alone. Seeded from ``seed`` through NumPy's ``SeedSequence``, so that its numbers are not those of the
+    default generator that initialised the networks."""
+    words = np.random.SeedSequence([int(seed), TRAINING_DRAWS_STREAM]).generate_state(2, np.uint32)
+    generator = torch.Generator(device=device)
+    generator.manual_seed((int(words[0]) << 31) ^ int(words[1]))
+    return generator
+
+
 def action_bounds(dataset: EpisodeDataset, action_space: Any | None) -> tuple[np.ndarray, np.ndarray]:
     """The Box the networks' [-1, 1] maps onto: the action space's, else [-1, 1] if the data fit in it."""
     if action_space is not None:
@@ -223,16 +238,18 @@ class StageRunner:
         seconds: wall seconds already spent on them.
         progress: show a progress bar.
         on_step: called with the stage's step count after every step (on the run's stream).
+        generator: the run's generator that ``step_fn`` draws from, registered with the captured graph (CUDA).
     """
 
     def __init__(self, name: str, step_fn: StepFn, steps: int, config: LoopSettings, device: torch.device,
                  log: MetricsLog, steps_done: int = 0, seconds: float = 0.0, progress: bool = False,
-                 on_step: Callable[[int], None] | None = None) -> None:
+                 on_step: Callable[[int], None] | None = None, generator: torch.Generator | None = None) -> None:
         if not 0 <= steps_done <= steps:
             raise ValueError(f"{name}: steps_done must be between 0 and {steps}, got {steps_done}")
         self.name, self.steps, self.config = name, steps, config
         self.step_fn: StepFn | None = step_fn
         self.device, self.log, self.progress, self.on_step = device, log, progress, on_step
+        self.generator = generator
         self.steps_done, self.seconds = steps_done, seconds
         self.capture = should_capture(config.capture, device) and steps - steps_done > 8
         self._step: CapturedStep | None = None
@@ -267,7 +284,9 @@ class StageRunner:
                     self._bar = tqdm(total=self.steps, initial=self.steps_done, desc=self.name, unit="step",
                                      dynamic_ncols=True, mininterval=1.0)
                 self._mark = (start, self.steps_done)
-                self._step = CapturedStep(self.step_fn, capture=self.capture, on_warmup=self._after_step)
+                generators = () if self.generator is None or not self.capture else (self.generator,)
+                self._step = CapturedStep(self.step_fn, capture=self.capture, on_warmup=self._after_step,
+                                          generators=generators)
                 ran = self._step.steps_done
             while ran < budget:
                 if deadline is not None and ran and time.perf_counter() >= deadline:
@@ -348,6 +367,7 @@ class StagedRun:
     log: MetricsLog
     progress: bool
     identity: dict[str, Any]
+    generator: torch.Generator  # the training draws' (training_generator), set with the learner
 
     # ---- set-up -----------------------------------------------------------------------------------------
 
@@ -402,7 +422,11 @@ class StagedRun:
             self.steps_by_stage.update({k: int(v) for k, v in saved["progress"]["steps"].items()})
             self.stage = saved["progress"]["stage"]
             self._restore_extra(decode_floats(saved.get("extra", {})))
-            self.resumed_cuda_rng = restore_rng(saved["rng"], tensors, self.device)
+            self.resumed_cuda_rng = restore_rng(saved["rng"], tensors, self.device, self.generator)
+            if "rng.training" not in tensors:
+                warnings.warn(f"the resume point in {self.out_path} predates runs' own training generators: the "
+                              "run continues from the same state, with training draws that start again from the "
+                              "seed", stacklevel=3)
             if torch.device(saved.get("device", "cpu")).type != self.device.type:
                 warnings.warn(f"the run in {self.out_path} moves from {saved.get('device')} to {self.device}: it "
                               "continues from the same state, but not bit for bit (other kernels, and the CUDA "
@@ -417,7 +441,7 @@ class StagedRun:
         self.runner: StageRunner | None = StageRunner(
             stage, step_fn, total, self.config, self.device, self.log,
             steps_done=done, seconds=self.timings[f"{stage}_seconds"], progress=self.progress,
-            on_step=self._snapshot_hook(stage))
+            on_step=self._snapshot_hook(stage), generator=self.generator)
 
     def _snapshot_hook(self, stage: str) -> Callable[[int], None] | None:
         """Every ``config.snapshot_interval`` steps of the last stage (before its last step, which the final
@@ -555,7 +579,7 @@ class StagedRun:
             "learner": learner_state(self.learner, self.optimizers(), tensors),
             "history_columns": history_tensors(self.log.history, tensors),
             "extra": encode_floats(self._extra_state()),
-            "rng": rng_state(self.device, tensors),  # last: nothing above draws random numbers
+            "rng": rng_state(self.device, tensors, self.generator),  # last: nothing above draws random numbers
             "saved_at_unix": time.time(),
         }
         return write_resume_point(self.out_path, state, tensors)
@@ -645,6 +669,7 @@ class YOEORun(StagedRun):
             })
         seed_everything(config.seed)
         device = self.device
+        self.generator = training_generator(config.seed, device)
         self.sampler = sampler = NStepSampler(normalise_actions(dataset, low, high), n=config.n_step,
                                               gamma=config.gamma, truncation=config.truncation, device=device)
         self.learner: YOEOLearner = YOEOLearner(dataset.obs_dim, dataset.act_dim, config).to(device)
@@ -664,7 +689,8 @@ class YOEORun(StagedRun):
     def _step_fn(self, stage: str) -> StepFn:
         # stage 2's step evaluates the frozen Y over the dataset once, here (at the stage's start or on resume)
         with cuda_matmul_tf32(self.config.tf32):
-            return training_step(self.learner, self.sampler, self.config.batch_size, stage, self.compiled_gathers)
+            return training_step(self.learner, self.sampler, self.config.batch_size, stage, self.compiled_gathers,
+                                 self.generator)
 
     @functools.cached_property
     def dataset_record(self) -> Any:
