@@ -7,10 +7,12 @@ ordinary run directory (``OUT/<name>/``, the same as ``yoeo train --out``): resu
 diagnostics and the final checkpoint. The suite writes ``OUT/suite_plan.json`` (the plan, every run's full config)
 and ``OUT/suite.json`` (each run's status, steps, timings and rate) next to them.
 
-On the CPU each run keeps its own random stream (the torch generator's state is swapped in around its chunks), so a
-run of a suite is bit for bit the run ``yoeo train`` would do alone. On CUDA the runs share the device's generator
-(swapping it under captured graphs is not safe), so their draws interleave: every run is still a correct run of its
-config, but not bit-reproducible from its seed alone.
+Every run draws its training randomness (batch indices, quantile fractions, regulariser actions) from a generator
+of its own (:func:`~yoeo_policies.trainer.training_generator`), registered with its CUDA graph, so a run's draws are
+those it would make alone, whatever runs beside it. (Drawing from the device's shared default generator, runs
+replayed at once on their own streams repeated each other's numbers under torch 2.11: ``bench/graph_rng_race.py``.)
+On the CPU each run's default random state is also swapped in around its chunks, so a run of a suite is bit for bit
+the run ``yoeo train`` would do alone; on CUDA the kernels are not bit-reproducible, but the draws are the run's.
 
     yoeo train-suite plan.json --out runs/ --time-limit 540          # stops cleanly, writes resume points
     yoeo train-suite plan.json --out runs/ --time-limit 540 --resume # continues every unfinished run
