@@ -31,6 +31,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from graph_rng_race import repeated_draws  # noqa: E402
 
 from yoeo_policies.algorithm import YOEOLearner  # noqa: E402
 from yoeo_policies.capture import CapturedStep, should_capture  # noqa: E402
@@ -48,8 +51,7 @@ def repeated_batches(indices: torch.Tensor) -> int:
     """How many batches of ``indices (steps, ...)`` equal an earlier batch: steps minus distinct batches."""
     if indices.ndim < 2:
         raise ValueError(f"indices must hold one batch per row, got shape {tuple(indices.shape)}")
-    flat = indices.reshape(indices.shape[0], -1)
-    return int(flat.shape[0] - torch.unique(flat, dim=0).shape[0])
+    return repeated_draws(indices.reshape(indices.shape[0], -1))
 
 
 def check_config(small: bool) -> YOEOConfig:
