@@ -412,7 +412,6 @@ class StagedRun:
         self.steps_by_stage = {stage: 0 for stage in self.stages}
         self.timings: dict[str, float] = {f"{stage}_seconds": 0.0 for stage in self.stages}
         self.stage = self.stages[0]
-        self.resumed_cuda_rng = True
         if saved is not None and tensors is not None:
             assert self.out_path is not None
             load_learner_state(self.learner, self.optimizers(), saved["learner"], tensors,
@@ -422,7 +421,7 @@ class StagedRun:
             self.steps_by_stage.update({k: int(v) for k, v in saved["progress"]["steps"].items()})
             self.stage = saved["progress"]["stage"]
             self._restore_extra(decode_floats(saved.get("extra", {})))
-            self.resumed_cuda_rng = restore_rng(saved["rng"], tensors, self.device, self.generator)
+            restore_rng(saved["rng"], tensors, self.device, self.generator)
             if "rng.training" not in tensors:
                 warnings.warn(f"the resume point in {self.out_path} predates runs' own training generators: the "
                               "run continues from the same state, with training draws that start again from the "
