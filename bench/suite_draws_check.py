@@ -38,7 +38,7 @@ from graph_rng_race import repeated_draws  # noqa: E402
 from yoeo_policies.algorithm import YOEOLearner  # noqa: E402
 from yoeo_policies.capture import CapturedStep, should_capture  # noqa: E402
 from yoeo_policies.config import YOEOConfig  # noqa: E402
-from yoeo_policies.data import contextual_bandit_dataset  # noqa: E402
+from yoeo_policies.data import EpisodeDataset, contextual_bandit_dataset  # noqa: E402
 from yoeo_policies.data.nstep import NStepSampler  # noqa: E402
 from yoeo_policies.steps import training_step  # noqa: E402
 from yoeo_policies.text_table import text_table  # noqa: E402
@@ -69,10 +69,9 @@ class _RecordedRun:
     """One run: a learner and sampler whose draws are also copied into :attr:`last` (the batch's start-state
     indices) and :attr:`sums` (the sums of the quantile fractions and regulariser draws), and its step."""
 
-    def __init__(self, config: YOEOConfig, stage: str, seed: int, device: torch.device,
+    def __init__(self, dataset: EpisodeDataset, config: YOEOConfig, stage: str, seed: int, device: torch.device,
                  generator: torch.Generator | None, capture: bool, compile_losses: bool = False) -> None:
         torch.manual_seed(seed)
-        dataset = contextual_bandit_dataset(num_samples=1000, seed=0)
         self.learner = YOEOLearner(dataset.obs_dim, dataset.act_dim, config).to(device)
         self.learner.make_optimizers(capturable=capture)
         if compile_losses:
@@ -117,17 +116,18 @@ def check(variant: str, runs: int, replays: int, stage: str, device: torch.devic
     if variant not in VARIANTS:
         raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
     config = check_config(small)
+    dataset = contextual_bandit_dataset(num_samples=1000, seed=0)
     capture = should_capture("auto", device)
     own = variant == "own generator"
     members, steps, histories, sums = [], [], [], []
     for index in range(runs):
         generator = training_generator(seed + index, device) if own else None
-        member = _RecordedRun(config, stage, seed + index, device, generator, capture, compile_losses)
+        member = _RecordedRun(dataset, config, stage, seed + index, device, generator, capture, compile_losses)
         stream = torch.cuda.Stream(device) if device.type == "cuda" else None
         if stream is not None:
             stream.wait_stream(torch.cuda.current_stream(device))
         with _on(stream):
-            captured = CapturedStep(member.step, capture=capture, generators=(generator,) if own and capture else ())
+            captured = CapturedStep(member.step, capture=capture, generators=() if generator is None else (generator,))
         members.append((member, stream))
         steps.append(captured)
         histories.append(torch.empty(replays, *member.last.shape, dtype=torch.long, device=device))
@@ -143,7 +143,8 @@ def check(variant: str, runs: int, replays: int, stage: str, device: torch.devic
     mismatched = 0
     for index, captured in enumerate(steps):
         alone_generator = training_generator(seed + index, device) if own else None
-        alone = _RecordedRun(config, stage, seed + index, device, alone_generator, capture=False)
+        alone = _RecordedRun(dataset, config, stage, seed + index, device, alone_generator,
+                             capture=False)
         expected, expected_sums = [], []
         for _ in range(captured.steps_done + replays):
             alone.step()

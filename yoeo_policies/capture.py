@@ -21,10 +21,10 @@ class CapturedStep:
     (on the side stream, where they are valid), so that a caller can log them like any other step.
 
     ``generators``: the CUDA generators other than the default that ``step_fn`` draws from, registered with the
-    graph so that every replay advances them (a capture cannot use an unregistered generator). A step replayed on
-    its own stream beside other graphs should draw only from generators of its own: torch 2.11 keeps the
-    graph-safe state of a generator in one place that every graph drawing from it reads, so concurrent replays
-    from one generator can repeat each other's numbers (``bench/graph_rng_race.py``).
+    graph so that every replay advances them (a capture cannot use an unregistered generator; without capture they
+    are not used). A step replayed on its own stream beside other graphs should draw only from generators of its
+    own: torch 2.11 keeps the graph-safe state of a generator in one place that every graph drawing from it reads,
+    so concurrent replays from one generator can repeat each other's numbers (``bench/graph_rng_race.py``).
     """
 
     def __init__(self, step_fn: StepFn, capture: bool, warmup: int = 3,

@@ -284,7 +284,7 @@ class StageRunner:
                     self._bar = tqdm(total=self.steps, initial=self.steps_done, desc=self.name, unit="step",
                                      dynamic_ncols=True, mininterval=1.0)
                 self._mark = (start, self.steps_done)
-                generators = () if self.generator is None or not self.capture else (self.generator,)
+                generators = () if self.generator is None else (self.generator,)
                 self._step = CapturedStep(self.step_fn, capture=self.capture, on_warmup=self._after_step,
                                           generators=generators)
                 ran = self._step.steps_done
